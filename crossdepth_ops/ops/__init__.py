@@ -1,0 +1,1 @@
+"""Op registry and the torch.library custom ops behind the public functions."""

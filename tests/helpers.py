@@ -1,0 +1,114 @@
+"""Test helpers: grids from hand-picked cells and a brute-force statement of SPEC.md.
+
+The brute-force functions loop over token pairs in Python, straight from the definitions
+of SPEC.md section 3 and 4, sharing no code with any backend.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+import crossdepth_ops as cdo
+from crossdepth_ops.grid import CylinderGrid
+
+
+def grid_from_cells(
+    cell: list[int] | Tensor,
+    image_id: list[int] | Tensor,
+    *,
+    n_theta: int,
+    n_h: int,
+    window: int,
+    n_frames: int = 1,
+    exclude_same_image: bool = True,
+    backend: str = "torch",
+    device: str | torch.device = "cpu",
+) -> CylinderGrid:
+    """A CylinderGrid whose cells are given directly (bypassing the binning)."""
+    cell = torch.as_tensor(cell, dtype=torch.int64, device=device)
+    image_id = torch.as_tensor(image_id, dtype=torch.int64, device=device)
+    n_cells = n_frames * n_h * n_theta
+    order, offsets, kmax = cdo.bucket_sort(cell, n_cells, return_max_occupancy=True,
+                                           backend=backend)
+    plane = n_h * n_theta
+    frame_id = torch.where(cell >= 0, cell // plane, 0)
+    return CylinderGrid(
+        cell=cell, image_id=image_id, frame_id=frame_id, order=order, offsets=offsets,
+        max_occupancy=kmax, h_range=torch.zeros(n_frames, 2, device=device),
+        n_theta=n_theta, n_h=n_h, window=window, n_frames=n_frames,
+        exclude_same_image=exclude_same_image,
+    )
+
+
+def brute_candidates(grid: CylinderGrid) -> list[list[int]]:
+    """Candidates of every token in canonical order, by looping over all pairs."""
+    cell = grid.cell.tolist()
+    img = grid.image_id.tolist()
+    order = grid.order.tolist()
+    sorted_pos = {t: p for p, t in enumerate(order)}
+    n_theta, n_h = grid.n_theta, grid.n_h
+    r = (grid.window - 1) // 2
+    result = []
+    for t, ct in enumerate(cell):
+        if ct < 0:
+            result.append([])
+            continue
+        ft, vt, ut = ct // (n_h * n_theta), (ct // n_theta) % n_h, ct % n_theta
+        keyed = []
+        for s, cs in enumerate(cell):
+            if cs < 0 or (grid.exclude_same_image and img[s] == img[t]):
+                continue
+            fs, vs, us = cs // (n_h * n_theta), (cs // n_theta) % n_h, cs % n_theta
+            if fs != ft or abs(vs - vt) > r:
+                continue
+            first_d = next((d for d in range(-r, r + 1) if (ut + d) % n_theta == us), None)
+            if first_d is None:
+                continue
+            keyed.append(((vs, first_d, sorted_pos[s]), s))
+        result.append([s for _, s in sorted(keyed)])
+    return result
+
+
+def dense_reference(
+    q: Tensor, k: Tensor, v: Tensor, grid: CylinderGrid, scale: float | None = None
+) -> tuple[Tensor, Tensor]:
+    """Float64 attention with a dense (T, T) mask from brute_candidates (small T only)."""
+    n = q.shape[0]
+    scale = q.shape[-1] ** -0.5 if scale is None else scale
+    mask = torch.zeros(n, n, dtype=torch.bool)
+    for t, cands in enumerate(brute_candidates(grid)):
+        mask[t, cands] = True
+    qd, kd, vd = (x.detach().double().cpu() for x in (q, k, v))
+    s = torch.einsum("thc,shc->hts", qd, kd) * scale
+    s = s.masked_fill(~mask, -math.inf)
+    lse = torch.logsumexp(s, dim=-1)  # (H, T)
+    p = torch.exp(s - torch.where(torch.isfinite(lse), lse, 0.0)[..., None])
+    p = torch.where(mask, p, 0.0)
+    out = torch.einsum("hts,shc->thc", p, vd)
+    return out, lse.T.contiguous()
+
+
+def rel_err(a: Tensor, b: Tensor) -> float:
+    """Relative Frobenius error ||a - b|| / ||b|| in float64 (0 when both are 0)."""
+    a, b = a.double().cpu(), b.double().cpu()
+    denom = b.norm().item()
+    diff = (a - b).norm().item()
+    return diff / denom if denom > 0 else diff
+
+
+def random_rig_grid(n_tokens: int, n_images: int, seed: int, *, n_theta: int = 24,
+                    n_h: int = 6, window: int = 5, n_frames: int = 1, backend: str = "torch",
+                    exclude_same_image: bool = True) -> CylinderGrid:
+    """A small random rig: points around the origin, some invalid."""
+    g = torch.Generator().manual_seed(seed)
+    pts = torch.randn(n_tokens, 3, generator=g, dtype=torch.float64) * 5
+    pts[::17] = float("nan")
+    img = torch.randint(0, n_images, (n_tokens,), generator=g)
+    frame = torch.randint(0, n_frames, (n_tokens,), generator=g)
+    valid = torch.rand(n_tokens, generator=g) > 0.1
+    return cdo.build_grid(pts, img, frame_id=frame, valid=valid, n_theta=n_theta, n_h=n_h,
+                          window=window, n_frames=n_frames, backend=backend,
+                          exclude_same_image=exclude_same_image)

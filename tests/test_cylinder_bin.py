@@ -1,0 +1,143 @@
+"""cylinder_bin: hand-worked cells, h ranges, invalid tokens, frames (SPEC.md section 1)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+import crossdepth_ops as cdo
+
+NAN = float("nan")
+INF = float("inf")
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_theta_bins_and_wrap(cpu_backend, dtype):
+    # n_theta = 4: u = floor((theta + pi) * 2 / pi) mod 4.
+    pts = torch.tensor(
+        [
+            [1.0, 0.0, 0.0],  # theta 0 -> 2.0 -> u 2
+            [1.0, 1.0, 0.0],  # pi/4 -> 2.5 -> 2
+            [-1.0, -1.0, 0.0],  # -3pi/4 -> 0.5 -> 0
+            [-1.0, 1.0, 0.0],  # 3pi/4 -> 3.5 -> 3
+            [-1.0, 0.0, 0.0],  # +pi -> 4.0 -> wraps to 0
+            [-1.0, -0.0, 0.0],  # -pi -> 0.0 -> 0
+            [1.0, -1.0, 0.0],  # -pi/4 -> 1.5 -> 1
+        ],
+        dtype=dtype,
+    )
+    cell, h_range = cdo.cylinder_bin(pts, n_theta=4, n_h=1, backend=cpu_backend)
+    assert cell.tolist() == [2, 2, 0, 3, 0, 0, 1]
+    assert cell.dtype == torch.int64
+    assert h_range.tolist() == [[0.0, 0.0]]
+
+
+def test_height_bins_clamp_and_range(cpu_backend):
+    # rho = 1, so h = z; h range [0, 2]; n_h = 4: v = floor(h / 2 * 4) clamped.
+    pts = torch.tensor([[1.0, 0, 0.0], [0, 1.0, 0.3], [0, -1.0, 1.0], [-0.6, 0.8, 2.0]])
+    cell, h_range = cdo.cylinder_bin(pts, n_theta=4, n_h=4, backend=cpu_backend)
+    assert h_range.tolist() == [[0.0, 2.0]]
+    v = (cell // 4).tolist()
+    assert v == [0, 0, 2, 3]  # 0.3 -> 0.6 -> 0; 1 -> 2; 2 -> 4 -> clamped to 3
+
+
+def test_h_is_z_over_rho(cpu_backend):
+    pts = torch.tensor([[3.0, 4.0, 5.0], [6.0, 8.0, 0.0], [0.0, 2.0, -4.0]], dtype=torch.float64)
+    _, h_range = cdo.cylinder_bin(pts, n_theta=8, n_h=2, backend=cpu_backend)
+    assert h_range.tolist() == [[-2.0, 1.0]]
+
+
+def test_degenerate_h_range_gives_row_zero(cpu_backend):
+    pts = torch.tensor([[1.0, 0.0, 0.5], [0.0, 2.0, 1.0], [-3.0, 0.0, 1.5]])
+    cell, h_range = cdo.cylinder_bin(pts, n_theta=4, n_h=8, backend=cpu_backend)
+    assert torch.equal(h_range, torch.tensor([[0.5, 0.5]]))
+    assert (cell // 4).tolist() == [0, 0, 0]
+
+
+def test_invalid_tokens_get_minus_one_and_leave_the_range(cpu_backend):
+    pts = torch.tensor(
+        [
+            [1.0, 0.0, 0.0],
+            [NAN, 0.0, 0.0],
+            [1.0, INF, 0.0],
+            [0.0, 0.0, 1.0],  # rho = 0
+            [1e-7, 0.0, 5.0],  # rho <= 1e-6
+            [1.0, 0.0, 100.0],  # masked out by valid
+            [0.0, 1.0, 1.0],
+        ]
+    )
+    valid = torch.tensor([True, True, True, True, True, False, True])
+    cell, h_range = cdo.cylinder_bin(pts, valid=valid, n_theta=4, n_h=2, backend=cpu_backend)
+    assert cell.tolist()[1:6] == [-1] * 5
+    assert h_range.tolist() == [[0.0, 1.0]]
+    assert cell[0] == 2 and cell[6] == 1 * 4 + 3
+
+
+def test_two_frames_have_their_own_range_and_offset(cpu_backend):
+    pts = torch.tensor([[1.0, 0, 0.0], [1.0, 0, 1.0], [1.0, 0, -4.0], [1.0, 0, 4.0]])
+    frame = torch.tensor([0, 0, 1, 1])
+    cell, h_range = cdo.cylinder_bin(pts, frame_id=frame, n_theta=4, n_h=2, backend=cpu_backend)
+    assert h_range.tolist() == [[0.0, 1.0], [-4.0, 4.0]]
+    plane = 2 * 4
+    assert cell.tolist() == [2, 1 * 4 + 2, plane + 2, plane + 4 + 2]
+
+
+def test_frame_without_valid_tokens_reports_zero_range(cpu_backend):
+    pts = torch.tensor([[1.0, 0, 0.0], [1.0, 0, 1.0], [NAN, 0, 0.0]])
+    frame = torch.tensor([0, 0, 2])
+    cell, h_range = cdo.cylinder_bin(pts, frame_id=frame, n_frames=3, n_theta=4, n_h=2,
+                                     backend=cpu_backend)
+    assert h_range.tolist() == [[0.0, 1.0], [0.0, 0.0], [0.0, 0.0]]
+    assert cell[2] == -1
+
+
+def test_fixed_h_range_broadcasts_and_clamps(cpu_backend):
+    pts = torch.tensor([[1.0, 0, -10.0], [1.0, 0, 0.5], [1.0, 0, 10.0]])
+    cell, h_range = cdo.cylinder_bin(pts, n_theta=4, n_h=4, h_range=torch.tensor([0.0, 1.0]),
+                                     backend=cpu_backend)
+    assert h_range.tolist() == [[0.0, 1.0]]
+    assert (cell // 4).tolist() == [0, 2, 3]
+
+
+def test_half_points_are_binned_in_float32(cpu_backend):
+    pts = torch.tensor([[1.0, 1.0, 0.0], [-1.0, 1.0, 1.0]], dtype=torch.float16)
+    cell, h_range = cdo.cylinder_bin(pts, n_theta=4, n_h=2, backend=cpu_backend)
+    assert h_range.dtype == torch.float32
+    ref, _ = cdo.cylinder_bin(pts.float(), n_theta=4, n_h=2, backend="torch")
+    assert torch.equal(cell, ref)
+
+
+def test_matches_formula_on_random_points(cpu_backend):
+    g = torch.Generator().manual_seed(3)
+    pts = torch.randn(5000, 3, generator=g, dtype=torch.float64) * 7
+    n_theta, n_h = 360, 128
+    cell, h_range = cdo.cylinder_bin(pts, n_theta=n_theta, n_h=n_h, backend=cpu_backend)
+    theta = torch.atan2(pts[:, 1], pts[:, 0])
+    h = pts[:, 2] / pts[:, :2].norm(dim=1)
+    assert torch.equal(h_range[0], torch.stack([h.min(), h.max()]))
+    u_cont = (theta + math.pi) * n_theta / (2 * math.pi)
+    v_cont = (h - h.min()) / (h.max() - h.min()) * n_h
+    u = torch.floor(u_cont).long() % n_theta
+    v = torch.floor(v_cont).long().clamp(0, n_h - 1)
+    expect = v * n_theta + u
+    # A token may fall on either side of a bin edge only within 1e-5 (relative) of it.
+    near_edge = ((u_cont - u_cont.round()).abs() <= 1e-5 * u_cont.abs().clamp(min=1)) | (
+        (v_cont - v_cont.round()).abs() <= 1e-5 * v_cont.abs().clamp(min=1)
+    )
+    assert torch.equal(cell[~near_edge], expect[~near_edge])
+    assert (cell >= 0).all()
+
+
+def test_deterministic(cpu_backend):
+    pts = torch.randn(3000, 3) * 5
+    frame = torch.randint(0, 3, (3000,))
+    a = cdo.cylinder_bin(pts, frame_id=frame, backend=cpu_backend)
+    b = cdo.cylinder_bin(pts, frame_id=frame, backend=cpu_backend)
+    assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+
+
+def test_empty_input(cpu_backend):
+    cell, h_range = cdo.cylinder_bin(torch.zeros(0, 3), backend=cpu_backend)
+    assert cell.shape == (0,) and h_range.tolist() == [[0.0, 0.0]]
