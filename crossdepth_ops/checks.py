@@ -6,7 +6,8 @@ dtype) naming the argument, what was expected and what was given. Bad *values* i
 
 Value checks on ids (negative, >= n_frames) read the tensor, so they run for CPU tensors
 only: on CUDA they would synchronise with the host, which the pipeline never does. CUDA
-kernels treat such tokens as invalid instead of indexing out of bounds.
+kernels treat such tokens as invalid instead of indexing out of bounds. They are skipped
+while torch.compile traces, too (a data-dependent branch would break the graph).
 """
 
 from __future__ import annotations
@@ -16,6 +17,11 @@ from torch import Tensor
 
 FLOAT_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
 INT_DTYPES = (torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)
+
+
+def _reads_values(t: Tensor) -> bool:
+    """Whether a value check may read ``t`` (see the module docstring)."""
+    return t.device.type == "cpu" and t.numel() > 0 and not torch.compiler.is_compiling()
 
 
 def _describe(t: Tensor) -> str:
@@ -70,14 +76,14 @@ def check_ids(name: str, ids: object, n_tokens: int, device: torch.device) -> Te
         raise TypeError(f"{name}: expected an integer dtype, got {ids.dtype}")
     _check_device(name, ids, device)
     ids = ids.to(torch.int64).contiguous()
-    if ids.device.type == "cpu" and n_tokens and int(ids.min()) < 0:
+    if _reads_values(ids) and int(ids.min()) < 0:
         raise ValueError(f"{name}: expected values >= 0, got min {int(ids.min())}")
     return ids
 
 
 def check_frame_ids(frame_id: Tensor, n_frames: int) -> None:
     """frame_id < n_frames (CPU tensors; see the module docstring)."""
-    if frame_id.device.type == "cpu" and frame_id.numel() and int(frame_id.max()) >= n_frames:
+    if _reads_values(frame_id) and int(frame_id.max()) >= n_frames:
         raise ValueError(
             f"frame_id: expected values < n_frames = {n_frames}, got max {int(frame_id.max())}"
         )
@@ -116,7 +122,7 @@ def check_cell(cell: object, n_cells: int) -> Tensor:
     if cell.dtype not in INT_DTYPES:
         raise TypeError(f"cell: expected an integer dtype, got {cell.dtype}")
     cell = cell.to(torch.int64).contiguous()
-    if cell.device.type == "cpu" and cell.numel():
+    if _reads_values(cell):
         lo, hi = int(cell.min()), int(cell.max())
         if lo < -1 or hi >= n_cells:
             raise ValueError(f"cell: expected values in [-1, {n_cells}), got [{lo}, {hi}]")

@@ -68,8 +68,19 @@ def available_backends(device: torch.device) -> list[str]:
 
 
 def resolve_backend(backend: str, device: torch.device) -> str:
-    """The concrete backend name for a request ("auto" or a name) on ``device``."""
+    """The concrete backend name for a request ("auto" or a name) on ``device``.
+
+    Under torch.compile the answer is taken once, at trace time, as a constant.
+    """
     if not isinstance(backend, str) or backend not in BACKEND_NAMES:
+        raise ValueError(f"backend: expected one of {BACKEND_NAMES}, got {backend!r}")
+    return _resolve(backend, device.type, device.index)
+
+
+@torch.compiler.assume_constant_result
+def _resolve(backend: str, device_type: str, index: int | None) -> str:
+    device = torch.device(device_type, index)
+    if backend not in BACKEND_NAMES:
         raise ValueError(f"backend: expected one of {BACKEND_NAMES}, got {backend!r}")
     if backend == "auto":
         backend = os.environ.get(ENV_VAR, "auto") or "auto"

@@ -1,0 +1,99 @@
+"""The custom ops: opcheck, fake tensors, torch.compile, build_grid from point maps."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import crossdepth_ops as cdo
+from crossdepth_ops.ops import custom_ops
+
+from .helpers import random_rig_grid
+
+
+def _grid_args(grid):
+    return (grid.cell, grid.image_id, grid.order, grid.offsets, grid.n_theta, grid.n_h,
+            grid.window, grid.exclude_same_image)
+
+
+def test_opcheck_cylinder_bin(cpu_backend):
+    pts = torch.randn(200, 3, dtype=torch.float64)
+    frame = torch.randint(0, 2, (200,))
+    valid = torch.rand(200) > 0.2
+    torch.library.opcheck(custom_ops.cylinder_bin_op,
+                          (pts, frame, valid, None, 2, 36, 8, cpu_backend))
+    torch.library.opcheck(custom_ops.cylinder_bin_op,
+                          (pts, frame, valid, torch.tensor([[-1.0, 1.0]] * 2).double(), 2, 36, 8,
+                           cpu_backend))
+
+
+def test_opcheck_bucket_sort(cpu_backend):
+    cell = torch.randint(-1, 50, (300,))
+    torch.library.opcheck(custom_ops.bucket_sort_op, (cell, 50, cpu_backend))
+
+
+def test_opcheck_window_neighbors(cpu_backend):
+    grid = random_rig_grid(200, 3, 1, backend=cpu_backend)
+    torch.library.opcheck(custom_ops.window_neighbors_op, (*_grid_args(grid), cpu_backend))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_opcheck_windowed_attention(cpu_backend, dtype):
+    grid = random_rig_grid(150, 3, 2, backend=cpu_backend)
+    q, k, v = (torch.randn(150, 2, 4, dtype=dtype, requires_grad=True) for _ in range(3))
+    args = (q, k, v, *_grid_args(grid), 0.5, cpu_backend)
+    torch.library.opcheck(custom_ops.windowed_attention_op, args)
+    out, lse = custom_ops.windowed_attention_op(*args)
+    torch.library.opcheck(
+        custom_ops.windowed_attention_backward_op,
+        (torch.randn_like(out), q.detach(), k.detach(), v.detach(), out.detach(), lse,
+         *_grid_args(grid), 0.5, cpu_backend),
+    )
+
+
+class _Pipeline(torch.nn.Module):
+    def __init__(self, backend: str):
+        super().__init__()
+        self.backend = backend
+        self.proj = torch.nn.Linear(8, 3 * 8)
+
+    def forward(self, points, image_id, x):
+        grid = cdo.build_grid(points, image_id, n_theta=24, n_h=6, n_frames=1,
+                              backend=self.backend)
+        q, k, v = self.proj(x).reshape(x.shape[0], 3, 2, 4).unbind(1)
+        return cdo.windowed_attention(q, k, v, grid, backend=self.backend)
+
+
+def test_torch_compile_fullgraph(cpu_backend):
+    g = torch.Generator().manual_seed(0)
+    pts = torch.randn(300, 3, generator=g) * 4
+    img = torch.randint(0, 3, (300,), generator=g)
+    x = torch.randn(300, 8, generator=g, requires_grad=True)
+    model = _Pipeline(cpu_backend)
+    eager = model(pts, img, x)
+    compiled = torch.compile(model, fullgraph=True, backend="aot_eager")
+    out = compiled(pts, img, x)
+    torch.testing.assert_close(out, eager)
+    out.sum().backward()
+    assert x.grad is not None and x.grad.abs().sum() > 0
+
+
+def test_build_grid_from_point_maps_packs_b_n_i_j(cpu_backend):
+    maps = torch.randn(2, 3, 4, 5, 3, dtype=torch.float64)
+    grid = cdo.build_grid(maps, n_theta=12, n_h=4, backend=cpu_backend)
+    assert grid.n_frames == 2 and grid.n_tokens == 120
+    assert grid.image_id.reshape(2, 3, 20)[:, :, 0].tolist() == [[0, 1, 2], [0, 1, 2]]
+    assert grid.frame_id.reshape(2, 60)[:, 0].tolist() == [0, 1]
+    packed = cdo.build_grid(maps.reshape(-1, 3), grid.image_id, frame_id=grid.frame_id,
+                            n_theta=12, n_h=4, backend=cpu_backend)
+    assert torch.equal(packed.cell, grid.cell) and torch.equal(packed.order, grid.order)
+
+
+def test_grid_fields(cpu_backend):
+    grid = random_rig_grid(100, 3, 3, n_frames=2, backend=cpu_backend)
+    assert grid.n_cells == 2 * grid.n_h * grid.n_theta
+    assert grid.offsets.shape == (grid.n_cells + 1,)
+    assert grid.max_occupancy.dim() == 0
+    assert int(grid.max_occupancy) == int(grid.offsets.diff().max())
+    assert torch.equal(grid.valid, grid.cell >= 0)
+    assert grid.h_range.shape == (2, 2)
