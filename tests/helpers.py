@@ -31,14 +31,23 @@ def grid_from_cells(
     cell = torch.as_tensor(cell, dtype=torch.int64, device=device)
     image_id = torch.as_tensor(image_id, dtype=torch.int64, device=device)
     n_cells = n_frames * n_h * n_theta
-    order, offsets, kmax = cdo.bucket_sort(cell, n_cells, return_max_occupancy=True,
-                                           backend=backend)
+    order, offsets, kmax = cdo.bucket_sort(
+        cell, n_cells, return_max_occupancy=True, backend=backend
+    )
     plane = n_h * n_theta
     frame_id = torch.where(cell >= 0, cell // plane, 0)
     return CylinderGrid(
-        cell=cell, image_id=image_id, frame_id=frame_id, order=order, offsets=offsets,
-        max_occupancy=kmax, h_range=torch.zeros(n_frames, 2, device=device),
-        n_theta=n_theta, n_h=n_h, window=window, n_frames=n_frames,
+        cell=cell,
+        image_id=image_id,
+        frame_id=frame_id,
+        order=order,
+        offsets=offsets,
+        max_occupancy=kmax,
+        h_range=torch.zeros(n_frames, 2, device=device),
+        n_theta=n_theta,
+        n_h=n_h,
+        window=window,
+        n_frames=n_frames,
         exclude_same_image=exclude_same_image,
     )
 
@@ -99,9 +108,18 @@ def rel_err(a: Tensor, b: Tensor) -> float:
     return diff / denom if denom > 0 else diff
 
 
-def random_rig_grid(n_tokens: int, n_images: int, seed: int, *, n_theta: int = 24,
-                    n_h: int = 6, window: int = 5, n_frames: int = 1, backend: str = "torch",
-                    exclude_same_image: bool = True) -> CylinderGrid:
+def random_rig_grid(
+    n_tokens: int,
+    n_images: int,
+    seed: int,
+    *,
+    n_theta: int = 24,
+    n_h: int = 6,
+    window: int = 5,
+    n_frames: int = 1,
+    backend: str = "torch",
+    exclude_same_image: bool = True,
+) -> CylinderGrid:
     """A small random rig: points around the origin, some invalid."""
     g = torch.Generator().manual_seed(seed)
     pts = torch.randn(n_tokens, 3, generator=g, dtype=torch.float64) * 5
@@ -109,6 +127,15 @@ def random_rig_grid(n_tokens: int, n_images: int, seed: int, *, n_theta: int = 2
     img = torch.randint(0, n_images, (n_tokens,), generator=g)
     frame = torch.randint(0, n_frames, (n_tokens,), generator=g)
     valid = torch.rand(n_tokens, generator=g) > 0.1
-    return cdo.build_grid(pts, img, frame_id=frame, valid=valid, n_theta=n_theta, n_h=n_h,
-                          window=window, n_frames=n_frames, backend=backend,
-                          exclude_same_image=exclude_same_image)
+    return cdo.build_grid(
+        pts,
+        img,
+        frame_id=frame,
+        valid=valid,
+        n_theta=n_theta,
+        n_h=n_h,
+        window=window,
+        n_frames=n_frames,
+        backend=backend,
+        exclude_same_image=exclude_same_image,
+    )

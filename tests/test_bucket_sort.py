@@ -9,8 +9,7 @@ import crossdepth_ops as cdo
 
 def test_hand_worked(cpu_backend):
     cell = torch.tensor([3, -1, 1, 3, 0, -1, 1])
-    order, offsets, kmax = cdo.bucket_sort(cell, 5, return_max_occupancy=True,
-                                           backend=cpu_backend)
+    order, offsets, kmax = cdo.bucket_sort(cell, 5, return_max_occupancy=True, backend=cpu_backend)
     assert order.tolist() == [4, 2, 6, 0, 3, 1, 5]
     assert offsets.tolist() == [0, 1, 3, 3, 5, 5]
     assert kmax.dim() == 0 and int(kmax) == 2
@@ -19,8 +18,7 @@ def test_hand_worked(cpu_backend):
 
 def test_all_tokens_in_one_cell(cpu_backend):
     cell = torch.full((1000,), 7)
-    order, offsets, kmax = cdo.bucket_sort(cell, 10, return_max_occupancy=True,
-                                           backend=cpu_backend)
+    order, offsets, kmax = cdo.bucket_sort(cell, 10, return_max_occupancy=True, backend=cpu_backend)
     assert torch.equal(order, torch.arange(1000))
     assert offsets.tolist() == [0] * 8 + [1000] * 3
     assert int(kmax) == 1000
@@ -28,8 +26,7 @@ def test_all_tokens_in_one_cell(cpu_backend):
 
 def test_all_invalid(cpu_backend):
     cell = torch.full((5,), -1)
-    order, offsets, kmax = cdo.bucket_sort(cell, 3, return_max_occupancy=True,
-                                           backend=cpu_backend)
+    order, offsets, kmax = cdo.bucket_sort(cell, 3, return_max_occupancy=True, backend=cpu_backend)
     assert order.tolist() == [0, 1, 2, 3, 4]
     assert offsets.tolist() == [0, 0, 0, 0]
     assert int(kmax) == 0
@@ -47,7 +44,7 @@ def test_random_against_definition(cpu_backend):
     assert offsets[1:].diff().tolist() == counts[1:].tolist()
     assert int(offsets[-1]) == int((cell >= 0).sum())
     for c in (0, 5, n_cells - 1):
-        members = order[offsets[c]:offsets[c + 1]]
+        members = order[offsets[c] : offsets[c + 1]]
         assert (cell[members] == c).all()
 
 

@@ -87,16 +87,18 @@ def test_two_frames_have_their_own_range_and_offset(cpu_backend):
 def test_frame_without_valid_tokens_reports_zero_range(cpu_backend):
     pts = torch.tensor([[1.0, 0, 0.0], [1.0, 0, 1.0], [NAN, 0, 0.0]])
     frame = torch.tensor([0, 0, 2])
-    cell, h_range = cdo.cylinder_bin(pts, frame_id=frame, n_frames=3, n_theta=4, n_h=2,
-                                     backend=cpu_backend)
+    cell, h_range = cdo.cylinder_bin(
+        pts, frame_id=frame, n_frames=3, n_theta=4, n_h=2, backend=cpu_backend
+    )
     assert h_range.tolist() == [[0.0, 1.0], [0.0, 0.0], [0.0, 0.0]]
     assert cell[2] == -1
 
 
 def test_fixed_h_range_broadcasts_and_clamps(cpu_backend):
     pts = torch.tensor([[1.0, 0, -10.0], [1.0, 0, 0.5], [1.0, 0, 10.0]])
-    cell, h_range = cdo.cylinder_bin(pts, n_theta=4, n_h=4, h_range=torch.tensor([0.0, 1.0]),
-                                     backend=cpu_backend)
+    cell, h_range = cdo.cylinder_bin(
+        pts, n_theta=4, n_h=4, h_range=torch.tensor([0.0, 1.0]), backend=cpu_backend
+    )
     assert h_range.tolist() == [[0.0, 1.0]]
     assert (cell // 4).tolist() == [0, 2, 3]
 

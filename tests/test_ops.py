@@ -12,19 +12,29 @@ from .helpers import random_rig_grid
 
 
 def _grid_args(grid):
-    return (grid.cell, grid.image_id, grid.order, grid.offsets, grid.n_theta, grid.n_h,
-            grid.window, grid.exclude_same_image)
+    return (
+        grid.cell,
+        grid.image_id,
+        grid.order,
+        grid.offsets,
+        grid.n_theta,
+        grid.n_h,
+        grid.window,
+        grid.exclude_same_image,
+    )
 
 
 def test_opcheck_cylinder_bin(cpu_backend):
     pts = torch.randn(200, 3, dtype=torch.float64)
     frame = torch.randint(0, 2, (200,))
     valid = torch.rand(200) > 0.2
-    torch.library.opcheck(custom_ops.cylinder_bin_op,
-                          (pts, frame, valid, None, 2, 36, 8, cpu_backend))
-    torch.library.opcheck(custom_ops.cylinder_bin_op,
-                          (pts, frame, valid, torch.tensor([[-1.0, 1.0]] * 2).double(), 2, 36, 8,
-                           cpu_backend))
+    torch.library.opcheck(
+        custom_ops.cylinder_bin_op, (pts, frame, valid, None, 2, 36, 8, cpu_backend)
+    )
+    torch.library.opcheck(
+        custom_ops.cylinder_bin_op,
+        (pts, frame, valid, torch.tensor([[-1.0, 1.0]] * 2).double(), 2, 36, 8, cpu_backend),
+    )
 
 
 def test_opcheck_bucket_sort(cpu_backend):
@@ -46,8 +56,17 @@ def test_opcheck_windowed_attention(cpu_backend, dtype):
     out, lse = custom_ops.windowed_attention_op(*args)
     torch.library.opcheck(
         custom_ops.windowed_attention_backward_op,
-        (torch.randn_like(out), q.detach(), k.detach(), v.detach(), out.detach(), lse,
-         *_grid_args(grid), 0.5, cpu_backend),
+        (
+            torch.randn_like(out),
+            q.detach(),
+            k.detach(),
+            v.detach(),
+            out.detach(),
+            lse,
+            *_grid_args(grid),
+            0.5,
+            cpu_backend,
+        ),
     )
 
 
@@ -58,8 +77,7 @@ class _Pipeline(torch.nn.Module):
         self.proj = torch.nn.Linear(8, 3 * 8)
 
     def forward(self, points, image_id, x):
-        grid = cdo.build_grid(points, image_id, n_theta=24, n_h=6, n_frames=1,
-                              backend=self.backend)
+        grid = cdo.build_grid(points, image_id, n_theta=24, n_h=6, n_frames=1, backend=self.backend)
         q, k, v = self.proj(x).reshape(x.shape[0], 3, 2, 4).unbind(1)
         return cdo.windowed_attention(q, k, v, grid, backend=self.backend)
 
@@ -84,8 +102,14 @@ def test_build_grid_from_point_maps_packs_b_n_i_j(cpu_backend):
     assert grid.n_frames == 2 and grid.n_tokens == 120
     assert grid.image_id.reshape(2, 3, 20)[:, :, 0].tolist() == [[0, 1, 2], [0, 1, 2]]
     assert grid.frame_id.reshape(2, 60)[:, 0].tolist() == [0, 1]
-    packed = cdo.build_grid(maps.reshape(-1, 3), grid.image_id, frame_id=grid.frame_id,
-                            n_theta=12, n_h=4, backend=cpu_backend)
+    packed = cdo.build_grid(
+        maps.reshape(-1, 3),
+        grid.image_id,
+        frame_id=grid.frame_id,
+        n_theta=12,
+        n_h=4,
+        backend=cpu_backend,
+    )
     assert torch.equal(packed.cell, grid.cell) and torch.equal(packed.order, grid.order)
 
 

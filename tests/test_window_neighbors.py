@@ -43,8 +43,9 @@ def test_hand_worked_wrap_and_exclusion(cpu_backend):
 
 
 def test_hand_worked_without_exclusion(cpu_backend):
-    grid = grid_from_cells(CELLS, IMAGES, n_theta=8, n_h=3, window=3,
-                           exclude_same_image=False, backend=cpu_backend)
+    grid = grid_from_cells(
+        CELLS, IMAGES, n_theta=8, n_h=3, window=3, exclude_same_image=False, backend=cpu_backend
+    )
     lists = _lists(grid, cpu_backend)
     assert lists[0] == [2, 1, 0, 4]  # row 0: C; row 1: u' 7: B, u' 0: A, E
     assert lists[3] == [3]  # D sees itself
@@ -67,15 +68,17 @@ def test_single_row_and_frames_do_not_mix(cpu_backend):
     n_theta, n_h = 6, 1
     plane = n_h * n_theta
     cells = [0, 1, plane + 0, plane + 1]
-    grid = grid_from_cells(cells, [0, 1, 0, 1], n_theta=n_theta, n_h=n_h, window=3,
-                           n_frames=2, backend=cpu_backend)
+    grid = grid_from_cells(
+        cells, [0, 1, 0, 1], n_theta=n_theta, n_h=n_h, window=3, n_frames=2, backend=cpu_backend
+    )
     assert _lists(grid, cpu_backend) == [[1], [0], [3], [2]]
 
 
 def test_all_tokens_in_one_cell(cpu_backend):
     n = 40
-    grid = grid_from_cells([5] * n, [i % 2 for i in range(n)], n_theta=10, n_h=2, window=5,
-                           backend=cpu_backend)
+    grid = grid_from_cells(
+        [5] * n, [i % 2 for i in range(n)], n_theta=10, n_h=2, window=5, backend=cpu_backend
+    )
     lists = _lists(grid, cpu_backend)
     assert lists[0] == list(range(1, n, 2))
     assert lists[1] == list(range(0, n, 2))
@@ -84,15 +87,17 @@ def test_all_tokens_in_one_cell(cpu_backend):
 @pytest.mark.parametrize("seed", [0, 1, 2])
 @pytest.mark.parametrize("window", [1, 3, 5])
 def test_random_rigs_match_brute_force(cpu_backend, seed, window):
-    grid = random_rig_grid(300, 4, seed, n_theta=12, n_h=5, window=window, n_frames=2,
-                           backend=cpu_backend)
+    grid = random_rig_grid(
+        300, 4, seed, n_theta=12, n_h=5, window=window, n_frames=2, backend=cpu_backend
+    )
     assert _lists(grid, cpu_backend) == brute_candidates(grid)
 
 
 @pytest.mark.parametrize("exclude", [True, False])
 def test_symmetry(cpu_backend, exclude):
-    grid = random_rig_grid(800, 6, 5, n_theta=20, n_h=6, exclude_same_image=exclude,
-                           backend=cpu_backend)
+    grid = random_rig_grid(
+        800, 6, 5, n_theta=20, n_h=6, exclude_same_image=exclude, backend=cpu_backend
+    )
     lists = _lists(grid, cpu_backend)
     pairs = {(t, s) for t, c in enumerate(lists) for s in c}
     assert pairs, "the rig must have candidates for the test to mean anything"

@@ -14,14 +14,17 @@ from .helpers import dense_reference, grid_from_cells, random_rig_grid, rel_err
 
 def _qkv(n, h, c, dtype, seed, requires_grad=False):
     g = torch.Generator().manual_seed(seed)
-    return [torch.randn(n, h, c, generator=g, dtype=dtype).requires_grad_(requires_grad)
-            for _ in range(3)]
+    return [
+        torch.randn(n, h, c, generator=g, dtype=dtype).requires_grad_(requires_grad)
+        for _ in range(3)
+    ]
 
 
 def test_hand_worked(cpu_backend):
     # n_theta 8, n_h 1, window 3. Query 0 (u 0, img 0) sees tokens 1 (u 1) and 2 (u 7).
-    grid = grid_from_cells([0, 1, 7, 4], [0, 1, 2, 3], n_theta=8, n_h=1, window=3,
-                           backend=cpu_backend)
+    grid = grid_from_cells(
+        [0, 1, 7, 4], [0, 1, 2, 3], n_theta=8, n_h=1, window=3, backend=cpu_backend
+    )
     q = torch.zeros(4, 1, 2, dtype=torch.float64)
     k = torch.zeros_like(q)
     v = torch.zeros_like(q)
@@ -30,8 +33,9 @@ def test_hand_worked(cpu_backend):
     k[2, 0] = torch.tensor([0.0, 5.0])
     v[1, 0] = torch.tensor([1.0, 2.0])
     v[2, 0] = torch.tensor([3.0, -1.0])
-    out, lse = cdo.windowed_attention(q, k, v, grid, scale=1.0, return_lse=True,
-                                      backend=cpu_backend)
+    out, lse = cdo.windowed_attention(
+        q, k, v, grid, scale=1.0, return_lse=True, backend=cpu_backend
+    )
     w1, w2 = math.exp(2.0), math.exp(0.0)
     expect = (w1 * torch.tensor([1.0, 2.0]) + w2 * torch.tensor([3.0, -1.0])) / (w1 + w2)
     torch.testing.assert_close(out[0, 0], expect.double())
@@ -45,8 +49,9 @@ def test_hand_worked(cpu_backend):
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("exclude", [True, False])
 def test_random_rigs_match_dense_reference(cpu_backend, dtype, exclude):
-    grid = random_rig_grid(400, 5, 1, n_theta=16, n_h=5, n_frames=2,
-                           exclude_same_image=exclude, backend=cpu_backend)
+    grid = random_rig_grid(
+        400, 5, 1, n_theta=16, n_h=5, n_frames=2, exclude_same_image=exclude, backend=cpu_backend
+    )
     q, k, v = _qkv(400, 3, 8, dtype, 2)
     out, lse = cdo.windowed_attention(q, k, v, grid, return_lse=True, backend=cpu_backend)
     ref_out, ref_lse = dense_reference(q, k, v, grid)
@@ -60,8 +65,9 @@ def test_random_rigs_match_dense_reference(cpu_backend, dtype, exclude):
 
 
 def test_invalid_and_empty_queries_get_zero_output_and_gradient(cpu_backend):
-    grid = grid_from_cells([0, -1, 3, 0, 0], [0, 0, 1, 1, 2], n_theta=8, n_h=1, window=1,
-                           backend=cpu_backend)
+    grid = grid_from_cells(
+        [0, -1, 3, 0, 0], [0, 0, 1, 1, 2], n_theta=8, n_h=1, window=1, backend=cpu_backend
+    )
     q, k, v = _qkv(5, 2, 4, torch.float64, 3, requires_grad=True)
     out, lse = cdo.windowed_attention(q, k, v, grid, return_lse=True, backend=cpu_backend)
     # Tokens 0, 3, 4 share cell 0 across images; token 1 is invalid; token 2 is alone.
@@ -98,7 +104,7 @@ def test_gradients_match_dense_reference(cpu_backend):
     mask = torch.zeros(300, 300, dtype=torch.bool)
     for t, c in enumerate(brute_candidates(grid)):
         mask[t, c] = True
-    s = torch.einsum("thc,shc->hts", q64, k64) * 8 ** -0.5
+    s = torch.einsum("thc,shc->hts", q64, k64) * 8**-0.5
     s = s.masked_fill(~mask, -math.inf)
     p = torch.nan_to_num(torch.softmax(s, dim=-1), nan=0.0)
     out64 = torch.einsum("hts,shc->thc", p, v64)
