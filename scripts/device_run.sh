@@ -1,0 +1,56 @@
+#!/usr/bin/env bash
+# One script for the GPU machine: build the extension (sm_90), run the GPU tests, the
+# sanitizers and the benchmark report, and leave everything under $OUT.
+#   bash scripts/device_run.sh [build] [test] [sanitize] [bench] [model]   (default: all)
+# Files: $OUT/device_run.tar.gz (all logs, JSON, plots) and $OUT/summary.txt.
+set -uo pipefail
+cd "$(dirname "$0")/.."
+OUT=${OUT:-$PWD/benchmarks/out}
+LOG=$OUT/run
+mkdir -p "$LOG"
+export PYTHONUNBUFFERED=1 PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH}
+export TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-9.0}
+PY=${PY:-python3}
+stages=("$@")
+[ ${#stages[@]} -eq 0 ] && stages=(build test sanitize bench model)
+summary() { echo "$*" | tee -a "$OUT/summary.txt"; }
+has() { local s; for s in "${stages[@]}"; do [ "$s" = "$1" ] && return 0; done; return 1; }
+
+summary "date $(date -u +%FT%TZ)"
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > "$LOG/gpu.txt" 2>&1
+summary "gpu $(cat "$LOG/gpu.txt")"
+$PY -c "import torch; print('torch', torch.__version__, 'cuda', torch.version.cuda)" | tee -a "$OUT/summary.txt"
+
+if has build; then
+    t0=$(date +%s)
+    if $PY setup.py build_ext --inplace > "$LOG/build.log" 2>&1; then
+        summary "build ok in $(( $(date +%s) - t0 )) s"
+    else
+        summary "build FAILED"; tail -40 "$LOG/build.log"
+    fi
+fi
+if has test; then
+    $PY -m pytest -q -p no:cacheprovider tests -x --timeout=900 -k "not warp" \
+        --junitxml="$LOG/tests.xml" > "$LOG/tests.log" 2>&1
+    summary "tests rc=$? $(tail -1 "$LOG/tests.log")"
+    grep -E "^(FAILED|ERROR)" "$LOG/tests.log" | head -20
+fi
+if has sanitize && [ -f scripts/sanitize.py ]; then
+    for tool in memcheck racecheck; do
+        compute-sanitizer --tool "$tool" --error-exitcode 9 $PY scripts/sanitize.py \
+            > "$LOG/sanitize_$tool.log" 2>&1
+        summary "sanitize $tool rc=$? $(grep -E 'ERROR SUMMARY' "$LOG/sanitize_$tool.log" | tail -1)"
+    done
+fi
+if has bench; then
+    $PY -m benchmarks.report --device cuda --out "$LOG" > "$LOG/report.log" 2>&1
+    summary "report rc=$?"
+    tail -60 "$LOG/report.log"
+fi
+if has model && [ -f benchmarks/bench_model_memory.py ]; then
+    $PY -m benchmarks.bench_model_memory --out "$LOG/model_memory.json" > "$LOG/model_memory.log" 2>&1
+    summary "model memory rc=$?"
+    tail -20 "$LOG/model_memory.log"
+fi
+tar -czf "$OUT/device_run.tar.gz" -C "$OUT" run
+cat "$OUT/summary.txt"
