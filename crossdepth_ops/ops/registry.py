@@ -28,7 +28,7 @@ BACKEND_NAMES = ("auto", *BACKENDS)
 # Fastest first, as measured (benchmarks/results, docs/benchmarks.md).
 AUTO_ORDER: dict[str, tuple[str, ...]] = {
     "cuda": ("cuda", "warp", "torch"),
-    "cpu": ("torch",),
+    "cpu": ("warp", "torch"),
 }
 
 ENV_VAR = "CROSSDEPTH_OPS_BACKEND"

@@ -1,0 +1,136 @@
+"""Warp runtime plumbing shared by the Warp kernels: lazy import, kernel cache, devices, launches.
+
+Nothing here imports Warp at module import time. ``warp()`` imports and initialises it on the
+first kernel call, so importing ``crossdepth_ops`` never pays Warp's start-up cost and never
+compiles a kernel.
+
+Every array a kernel touches is a torch tensor wrapped zero-copy (``wp.from_torch``), so torch's
+allocator owns all memory (peak-memory numbers and CUDA graphs see it), and every launch goes to
+torch's current CUDA stream, so Warp work is ordered with the surrounding torch work without any
+synchronisation.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import importlib.util
+import os
+from collections.abc import Iterator, Sequence
+from types import ModuleType
+from typing import Any
+
+import torch
+
+CACHE_ENV = "CROSSDEPTH_OPS_WARP_CACHE"
+"""Environment variable naming Warp's kernel cache directory (Warp appends its version)."""
+
+INSTALL_HINT = "warp-lang is not installed: pip install warp-lang"
+
+
+def unavailable_reason(device: torch.device) -> str | None:
+    """Why the Warp backend cannot run on ``device``, or None when it can.
+
+    CPU needs only an importable warp-lang (checked without importing it). CUDA devices also need
+    Warp to see the device, which initialises Warp once.
+    """
+    if importlib.util.find_spec("warp") is None:
+        return INSTALL_HINT
+    if device.type == "cpu":
+        return None
+    if device.type != "cuda":
+        return f"the warp backend runs on CPU and CUDA devices, got device type {device.type!r}"
+    if not torch.cuda.is_available():
+        return "torch sees no CUDA device"
+    wp = warp()
+    index = torch.cuda.current_device() if device.index is None else device.index
+    count = wp.get_cuda_device_count()
+    if index >= count:
+        return (
+            f"Warp sees {count} CUDA device(s), so it cannot run on {device} "
+            "(no CUDA driver that Warp can use?)"
+        )
+    return None
+
+
+@functools.cache
+def warp() -> ModuleType:
+    """Import and initialise Warp once, applying ``CROSSDEPTH_OPS_WARP_CACHE``.
+
+    The cache variable is applied only while Warp has no cache directory yet, i.e. when
+    crossdepth_ops is the first to initialise Warp and the program did not set
+    ``warp.config.kernel_cache_dir`` itself; otherwise Warp's own setting stays in effect.
+    """
+    import warp as wp  # noqa: PLC0415  (lazy on purpose: see the module docstring)
+
+    cache_dir = os.environ.get(CACHE_ENV)
+    if cache_dir and wp.config.kernel_cache_dir is None:
+        wp.config.kernel_cache_dir = cache_dir
+    wp.init()
+    return wp
+
+
+def float_types(wp: ModuleType) -> dict[torch.dtype, Any]:
+    """The Warp scalar type of each torch floating dtype the Warp kernels are compiled for."""
+    return {torch.float32: wp.float32, torch.float64: wp.float64}
+
+
+def wrap(tensor: torch.Tensor) -> Any:
+    """Zero-copy Warp view of a torch tensor, without a gradient (autograd is torch's business).
+
+    Returns the light-weight array descriptor rather than a ``wp.array``: it is what a launch
+    needs, and building it costs a fraction of a ``wp.array``.
+    """
+    return warp().from_torch(tensor, requires_grad=False, return_ctype=True)
+
+
+@functools.cache
+def _warp_device(device: torch.device) -> Any:
+    return warp().device_from_torch(device)
+
+
+def launch(
+    kernel: Any, dim: int | tuple[int, ...], args: Sequence[Any], device: torch.device
+) -> None:
+    """Launch ``kernel`` over ``dim`` threads on torch's current stream of ``device``.
+
+    Tensors in ``args`` are wrapped zero-copy; other arguments (Python scalars) pass through.
+    The launch is asynchronous on CUDA; nothing here waits for the device.
+    """
+    wp = warp()
+    inputs = [wrap(a) if isinstance(a, torch.Tensor) else a for a in args]
+    if device.type == "cuda":
+        wp.launch(kernel, dim=dim, inputs=inputs, stream=_current_stream(device))
+    else:
+        wp.launch(kernel, dim=dim, inputs=inputs, device=_warp_device(device))
+
+
+_streams: dict[torch.device, Any] = {}
+
+
+def _current_stream(device: torch.device) -> Any:
+    """Warp's handle of torch's current stream on ``device``.
+
+    The handle of the last stream seen per device is kept: each new handle registers the stream
+    with Warp, and Warp keys the scratch buffers of its sorts by that registration, so a fresh
+    handle per call would re-allocate them on every sort.
+    """
+    torch_stream = torch.cuda.current_stream(device)
+    handle = _streams.get(device)
+    if handle is None or handle.cuda_stream != torch_stream.cuda_stream:
+        handle = warp().stream_from_torch(torch_stream)
+        _streams[device] = handle
+    return handle
+
+
+@contextlib.contextmanager
+def torch_stream(device: torch.device) -> Iterator[None]:
+    """Make torch's current stream Warp's current stream, for Warp library calls (e.g. sorts).
+
+    ``sync_enter=False``: the work is already ordered on that one stream, no event is needed.
+    """
+    if device.type != "cuda":
+        yield
+        return
+    with warp().ScopedStream(_current_stream(device), sync_enter=False):
+        yield
