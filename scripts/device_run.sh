@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # One script for the GPU machine: build the extension (sm_90), run the GPU tests, the
 # sanitizers and the benchmark report, and leave everything under $OUT.
-#   bash scripts/device_run.sh [build] [test] [sanitize] [bench] [model]   (default: all)
+#   bash scripts/device_run.sh [build] [test] [sanitize] [timing] [bench] [model]   (default: all)
+#   TESTS  the test paths to run on the GPU (default tests/test_cuda_backend.py)
 # Files: $OUT/device_run.tar.gz (all logs, JSON, plots) and $OUT/summary.txt.
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -12,7 +13,7 @@ export PYTHONUNBUFFERED=1 PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH}
 export TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-9.0}
 PY=${PY:-python3}
 stages=("$@")
-[ ${#stages[@]} -eq 0 ] && stages=(build test sanitize bench model)
+[ ${#stages[@]} -eq 0 ] && stages=(build test sanitize timing bench model)
 summary() { echo "$*" | tee -a "$OUT/summary.txt"; }
 has() { local s; for s in "${stages[@]}"; do [ "$s" = "$1" ] && return 0; done; return 1; }
 
@@ -23,14 +24,14 @@ $PY -c "import torch; print('torch', torch.__version__, 'cuda', torch.version.cu
 
 if has build; then
     t0=$(date +%s)
-    if $PY setup.py build_ext --inplace > "$LOG/build.log" 2>&1; then
+    if MAX_JOBS=${MAX_JOBS:-16} $PY setup.py build_ext --inplace > "$LOG/build.log" 2>&1; then
         summary "build ok in $(( $(date +%s) - t0 )) s"
     else
         summary "build FAILED"; tail -40 "$LOG/build.log"
     fi
 fi
 if has test; then
-    $PY -m pytest -q -p no:cacheprovider tests -x --timeout=900 -k "not warp" \
+    $PY -m pytest -q -p no:cacheprovider ${TESTS:-tests/test_cuda_backend.py} --timeout=300 \
         --junitxml="$LOG/tests.xml" > "$LOG/tests.log" 2>&1
     summary "tests rc=$? $(tail -1 "$LOG/tests.log")"
     grep -E "^(FAILED|ERROR)" "$LOG/tests.log" | head -20
@@ -41,6 +42,11 @@ if has sanitize && [ -f scripts/sanitize.py ]; then
             > "$LOG/sanitize_$tool.log" 2>&1
         summary "sanitize $tool rc=$? $(grep -E 'ERROR SUMMARY' "$LOG/sanitize_$tool.log" | tail -1)"
     done
+fi
+if has timing; then
+    OUT=$LOG $PY benchmarks/cuda_timing.py > "$LOG/timing.log" 2>&1
+    summary "timing rc=$?"
+    tail -5 "$LOG/timing.log"
 fi
 if has bench; then
     $PY -m benchmarks.report --device cuda --out "$LOG" > "$LOG/report.log" 2>&1

@@ -1,0 +1,148 @@
+// Shared device helpers of the crossdepth_ops CUDA kernels.
+//
+// The window traversal below is THE definition of a query's candidate set on the GPU
+// (SPEC.md section 3, docs/backends.md "Derived quantities"); window_neighbors, the
+// attention forward and the attention backward all walk windows through it, so the three
+// cannot disagree on which tokens are candidates or in which order they are visited.
+#pragma once
+
+#include <ATen/cuda/CUDAContext.h>
+#include <c10/cuda/CUDAException.h>
+#include <cuda_runtime.h>
+
+#include <cstdint>
+
+namespace crossdepth_ops {
+namespace cuda {
+
+constexpr int kWarpSize = 32;
+
+// Blocks needed to give `n` items one thread (or one warp, with per_block = warps) each.
+inline int64_t blocks_for(int64_t n, int64_t per_block) {
+  return n <= 0 ? 1 : (n + per_block - 1) / per_block;
+}
+
+// Accumulation type: float32 for every floating dtype but float64.
+template <typename scalar_t>
+struct AccType {
+  using type = float;
+};
+template <>
+struct AccType<double> {
+  using type = double;
+};
+
+// Second line of validation (the Python boundary checks first, crossdepth_ops/checks.py):
+// a CUDA tensor of the given dtype and rank.
+inline void check_input(const at::Tensor& t, const char* name, at::ScalarType dtype,
+                        int64_t dim) {
+  TORCH_CHECK(t.is_cuda(), name, " must be a CUDA tensor, got device ", t.device());
+  TORCH_CHECK(t.scalar_type() == dtype, name, " must have dtype ", dtype, ", got ",
+              t.scalar_type());
+  TORCH_CHECK(t.dim() == dim, name, " must have ", dim, " dimensions, got shape ", t.sizes());
+}
+
+// Sum over the 32 lanes of a warp; every lane gets the total. The butterfly order is
+// fixed, so the result is bit-identical run to run.
+template <typename acc_t>
+__device__ __forceinline__ acc_t warp_sum(acc_t x) {
+#pragma unroll
+  for (int m = kWarpSize / 2; m > 0; m >>= 1) {
+    x += __shfl_xor_sync(0xffffffffu, x, m);
+  }
+  return x;
+}
+
+__device__ __forceinline__ float exp_acc(float x) { return expf(x); }
+__device__ __forceinline__ double exp_acc(double x) { return exp(x); }
+__device__ __forceinline__ float log_acc(float x) { return logf(x); }
+__device__ __forceinline__ double log_acc(double x) { return log(x); }
+
+// Static description of the window: the grid's shape, the window radius r = (K_W-1)/2 and
+// the number of cells n_cells = n_frames * n_h * n_theta (offsets has n_cells + 1 entries).
+struct WindowGeom {
+  int64_t n_theta;
+  int64_t n_h;
+  int64_t r;
+  int64_t n_cells;
+};
+
+// A token takes part when its cell lies on the grid. The public layer cannot check cell
+// values on CUDA without a host read, so the kernels treat any other value like -1 (invalid)
+// rather than index out of bounds.
+__device__ __forceinline__ bool on_grid(int64_t cell, const WindowGeom& g) {
+  return cell >= 0 && cell < g.n_cells;
+}
+
+// The window of a grid whose bucket offsets are `offsets` ((n_frames * n_h * n_theta + 1,)).
+inline WindowGeom make_geom(int64_t n_theta, int64_t n_h, int64_t window,
+                            const at::Tensor& offsets) {
+  TORCH_CHECK(n_theta >= 1 && n_h >= 1, "n_theta and n_h must be >= 1, got ", n_theta, " and ",
+              n_h);
+  TORCH_CHECK(window >= 1 && window % 2 == 1, "window must be odd and >= 1, got ", window);
+  check_input(offsets, "offsets", at::kLong, 1);
+  const int64_t plane = n_h * n_theta;
+  const int64_t n_cells = offsets.size(0) - 1;
+  TORCH_CHECK(n_cells >= plane && n_cells % plane == 0,
+              "offsets must have shape (n_frames * n_h * n_theta + 1,) with n_h * n_theta = ",
+              plane, ", got ", offsets.sizes());
+  return WindowGeom{n_theta, n_h, (window - 1) / 2, n_cells};
+}
+
+// Calls fn(begin, end) for each contiguous range [begin, end) of SORTED positions that
+// makes up the window of `cell` (on the grid), in canonical order: rows v'
+// ascending, then angular offsets d = -r .. min(r, n_theta - r - 1) ascending.
+//
+// Why ranges: in bucket order, the cells u'..u'' of one row are consecutive, so a row of
+// the window is one range [offsets[c0], offsets[c1 + 1]), or two where the offsets wrap
+// past n_theta. The d range has at most n_theta entries (it de-duplicates cells when
+// n_theta <= 2r), so the cells u + d span at most one multiple of n_theta: at most two
+// ranges per row, and visiting the first range before the second keeps d ascending.
+template <typename Fn>
+__device__ __forceinline__ void for_each_window_range(int64_t cell, const WindowGeom& g,
+                                                      const int64_t* __restrict__ offsets,
+                                                      Fn&& fn) {
+  const int64_t plane = g.n_h * g.n_theta;
+  const int64_t f = cell / plane;
+  const int64_t v = (cell / g.n_theta) % g.n_h;
+  const int64_t u = cell % g.n_theta;
+  const int64_t d_lo = -g.r;
+  const int64_t d_hi = g.r < g.n_theta - g.r - 1 ? g.r : g.n_theta - g.r - 1;
+  const int64_t len = d_hi - d_lo + 1;  // cells per row, 1 <= len <= n_theta
+  int64_t a = (u + d_lo) % g.n_theta;   // first cell of the row, floor-mod
+  if (a < 0) a += g.n_theta;
+  const int64_t v_lo = v - g.r < 0 ? 0 : v - g.r;
+  const int64_t v_hi = v + g.r > g.n_h - 1 ? g.n_h - 1 : v + g.r;
+  for (int64_t vv = v_lo; vv <= v_hi; ++vv) {
+    const int64_t row = (f * g.n_h + vv) * g.n_theta;
+    if (a + len <= g.n_theta) {
+      fn(offsets[row + a], offsets[row + a + len]);
+    } else {
+      fn(offsets[row + a], offsets[row + g.n_theta]);
+      fn(offsets[row], offsets[row + a + len - g.n_theta]);
+    }
+  }
+}
+
+// Calls fn(s) for every candidate token s of a query with cell `cell` (on the grid) and camera
+// `img`, in canonical order (SPEC.md section 3). Cells hold valid tokens only, so the
+// same-image test is the only per-candidate mask.
+template <typename Fn>
+__device__ __forceinline__ void for_each_candidate(int64_t cell, int64_t img,
+                                                   bool exclude_same_image,
+                                                   const WindowGeom& g,
+                                                   const int64_t* __restrict__ order,
+                                                   const int64_t* __restrict__ offsets,
+                                                   const int64_t* __restrict__ image_id,
+                                                   Fn&& fn) {
+  for_each_window_range(cell, g, offsets, [&](int64_t begin, int64_t end) {
+    for (int64_t p = begin; p < end; ++p) {
+      const int64_t s = order[p];
+      if (exclude_same_image && image_id[s] == img) continue;
+      fn(s);
+    }
+  });
+}
+
+}  // namespace cuda
+}  // namespace crossdepth_ops

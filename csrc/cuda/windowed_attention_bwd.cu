@@ -1,0 +1,203 @@
+// windowed_attention_bwd: fused cross-image windowed attention, backward (SPEC.md section 4).
+//
+// windowed_attention_bwd_cuda(grad_out, q, k, v, out, lse, cell, image_id, order, offsets,
+//                             n_theta, n_h, window, exclude_same_image, scale)
+//   grad_out, q, k, v, out  (T, H, C) one dtype (float64 | float32 | float16 | bfloat16), CUDA.
+//   lse       (T, H) float32 (float64 for float64): as returned by the forward.
+//   cell, image_id, order, offsets, n_theta, n_h, window, exclude_same_image, scale: as for
+//             windowed_attention_fwd_cuda.
+// Returns
+//   dq, dk, dv (T, H, C) q.dtype; 0 for invalid tokens and tokens without candidates.
+//
+// With P_tj = exp(scale <q_t, k_j> - lse_t), dP_tj = <dO_t, v_j> and D_t = <dO_t, O_t>:
+//   dq_t = scale * sum_{j in S(t)} P_tj (dP_tj - D_t) k_j
+//   dk_j = scale * sum_{t in S(j)} P_tj (dP_tj - D_t) q_t
+//   dv_j =         sum_{t in S(j)} P_tj dO_t
+// The candidate relation is symmetric (SPEC.md section 3), so token x gets all three of its
+// gradients from ONE walk over its own window (for_each_candidate, the forward's traversal):
+// for each candidate y, x is the query of the pair (x, y) for dq_x and the key of the pair
+// (y, x) for dk_x and dv_x. One warp per (token, head) writes its three rows and nothing
+// else: no atomics, a fixed summation order, bit-identical results run to run.
+// Two launches: D, then the gradients.
+#include <ATen/ATen.h>
+#include <ATen/Dispatch.h>
+#include <c10/cuda/CUDAGuard.h>
+
+#include "cuda/attention.cuh"
+#include "cuda/common.cuh"
+#include "ops.h"
+
+namespace crossdepth_ops {
+namespace cuda {
+namespace {
+
+constexpr int kWarpsPerBlock = 8;
+
+// D[t, h] = <dO[t, h], O[t, h]> in the accumulation type, one warp per (token, head).
+template <typename scalar_t, int E>
+__global__ void __launch_bounds__(kWarpsPerBlock* kWarpSize)
+    attention_delta_kernel(const scalar_t* __restrict__ grad_out,
+                           const scalar_t* __restrict__ out, int64_t TH, int64_t C,
+                           typename AccType<scalar_t>::type* __restrict__ delta) {
+  using acc_t = typename AccType<scalar_t>::type;
+  const int64_t w = static_cast<int64_t>(blockIdx.x) * kWarpsPerBlock + threadIdx.x / kWarpSize;
+  if (w >= TH) return;
+  const int lane = threadIdx.x % kWarpSize;
+  acc_t d = acc_t(0);
+#pragma unroll
+  for (int e = 0; e < E; ++e) {
+    const int64_t c = lane + e * kWarpSize;
+    if (c < C) d += static_cast<acc_t>(grad_out[w * C + c]) * static_cast<acc_t>(out[w * C + c]);
+  }
+  d = warp_sum(d);
+  if (lane == 0) delta[w] = d;
+}
+
+template <typename scalar_t, int E>
+__global__ void __launch_bounds__(kWarpsPerBlock* kWarpSize)
+    attention_bwd_kernel(const scalar_t* __restrict__ grad_out, const scalar_t* __restrict__ q,
+                         const scalar_t* __restrict__ k, const scalar_t* __restrict__ v,
+                         const typename AccType<scalar_t>::type* __restrict__ lse,
+                         const typename AccType<scalar_t>::type* __restrict__ delta,
+                         const int64_t* __restrict__ cell, const int64_t* __restrict__ image_id,
+                         const int64_t* __restrict__ order, const int64_t* __restrict__ offsets,
+                         int64_t T, int64_t H, int64_t C, WindowGeom g, bool exclude_same_image,
+                         typename AccType<scalar_t>::type scale, scalar_t* __restrict__ dq,
+                         scalar_t* __restrict__ dk, scalar_t* __restrict__ dv) {
+  using acc_t = typename AccType<scalar_t>::type;
+  const int64_t w = static_cast<int64_t>(blockIdx.x) * kWarpsPerBlock + threadIdx.x / kWarpSize;
+  if (w >= T * H) return;  // whole warps leave together: the shuffles below stay full
+  const int lane = threadIdx.x % kWarpSize;
+  const int64_t x = w / H;
+  const int64_t h = w % H;
+  const int64_t row = w * C;
+  const int64_t c0 = cell[x];
+
+  acc_t qx[E], kx[E], vx[E], dox[E], gq[E], gk[E], gv[E];
+#pragma unroll
+  for (int e = 0; e < E; ++e) {
+    const int64_t c = lane + e * kWarpSize;
+    const bool in = c < C;
+    qx[e] = in ? static_cast<acc_t>(q[row + c]) : acc_t(0);
+    kx[e] = in ? static_cast<acc_t>(k[row + c]) : acc_t(0);
+    vx[e] = in ? static_cast<acc_t>(v[row + c]) : acc_t(0);
+    dox[e] = in ? static_cast<acc_t>(grad_out[row + c]) : acc_t(0);
+    gq[e] = gk[e] = gv[e] = acc_t(0);
+  }
+  if (on_grid(c0, g)) {
+    const acc_t lse_x = lse[w];
+    const acc_t delta_x = delta[w];
+    for_each_candidate(c0, image_id[x], exclude_same_image, g, order, offsets, image_id,
+                       [&](int64_t y) {
+      const int64_t wy = y * H + h;
+      const int64_t yrow = wy * C;
+      acc_t qy[E], ky[E], vy[E], doy[E];
+      // Partial dot products of this lane: <q_x,k_y>, <dO_x,v_y>, <q_y,k_x>, <dO_y,v_x>.
+      acc_t s_xy = acc_t(0), dp_xy = acc_t(0), s_yx = acc_t(0), dp_yx = acc_t(0);
+#pragma unroll
+      for (int e = 0; e < E; ++e) {
+        const int64_t c = lane + e * kWarpSize;
+        const bool in = c < C;
+        qy[e] = in ? static_cast<acc_t>(q[yrow + c]) : acc_t(0);
+        ky[e] = in ? static_cast<acc_t>(k[yrow + c]) : acc_t(0);
+        vy[e] = in ? static_cast<acc_t>(v[yrow + c]) : acc_t(0);
+        doy[e] = in ? static_cast<acc_t>(grad_out[yrow + c]) : acc_t(0);
+        s_xy += qx[e] * ky[e];
+        dp_xy += dox[e] * vy[e];
+        s_yx += qy[e] * kx[e];
+        dp_yx += doy[e] * vx[e];
+      }
+      s_xy = warp_sum(s_xy);
+      dp_xy = warp_sum(dp_xy);
+      s_yx = warp_sum(s_yx);
+      dp_yx = warp_sum(dp_yx);
+      // x as the query of (x, y); lse_y is finite because x is a candidate of y.
+      const acc_t p_xy = exp_acc(s_xy * scale - lse_x);
+      const acc_t p_yx = exp_acc(s_yx * scale - lse[wy]);
+      const acc_t ds_xy = p_xy * (dp_xy - delta_x);
+      const acc_t ds_yx = p_yx * (dp_yx - delta[wy]);
+#pragma unroll
+      for (int e = 0; e < E; ++e) {
+        gq[e] += ds_xy * ky[e];
+        gk[e] += ds_yx * qy[e];
+        gv[e] += p_yx * doy[e];
+      }
+    });
+  }
+#pragma unroll
+  for (int e = 0; e < E; ++e) {
+    const int64_t c = lane + e * kWarpSize;
+    if (c < C) {
+      dq[row + c] = static_cast<scalar_t>(gq[e] * scale);
+      dk[row + c] = static_cast<scalar_t>(gk[e] * scale);
+      dv[row + c] = static_cast<scalar_t>(gv[e]);
+    }
+  }
+}
+
+template <typename scalar_t, int E>
+void launch_bwd(const at::Tensor& grad_out, const at::Tensor& q, const at::Tensor& k,
+                const at::Tensor& v, const at::Tensor& out, const at::Tensor& lse,
+                const at::Tensor& cell, const at::Tensor& image_id, const at::Tensor& order,
+                const at::Tensor& offsets, const WindowGeom& g, bool exclude_same_image,
+                double scale, at::Tensor& dq, at::Tensor& dk, at::Tensor& dv) {
+  using acc_t = typename AccType<scalar_t>::type;
+  const int64_t T = q.size(0), H = q.size(1), C = q.size(2);
+  const auto stream = at::cuda::getCurrentCUDAStream();
+  const int64_t blocks = blocks_for(T * H, kWarpsPerBlock);
+  at::Tensor delta = at::empty({T, H}, lse.options());
+  attention_delta_kernel<scalar_t, E><<<blocks, kWarpsPerBlock * kWarpSize, 0, stream>>>(
+      grad_out.data_ptr<scalar_t>(), out.data_ptr<scalar_t>(), T * H, C,
+      delta.data_ptr<acc_t>());
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+  attention_bwd_kernel<scalar_t, E><<<blocks, kWarpsPerBlock * kWarpSize, 0, stream>>>(
+      grad_out.data_ptr<scalar_t>(), q.data_ptr<scalar_t>(), k.data_ptr<scalar_t>(),
+      v.data_ptr<scalar_t>(), lse.data_ptr<acc_t>(), delta.data_ptr<acc_t>(),
+      cell.data_ptr<int64_t>(), image_id.data_ptr<int64_t>(), order.data_ptr<int64_t>(),
+      offsets.data_ptr<int64_t>(), T, H, C, g, exclude_same_image, static_cast<acc_t>(scale),
+      dq.data_ptr<scalar_t>(), dk.data_ptr<scalar_t>(), dv.data_ptr<scalar_t>());
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+}
+
+}  // namespace
+}  // namespace cuda
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> windowed_attention_bwd_cuda(
+    const at::Tensor& grad_out, const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
+    const at::Tensor& out, const at::Tensor& lse, const at::Tensor& cell,
+    const at::Tensor& image_id, const at::Tensor& order, const at::Tensor& offsets,
+    int64_t n_theta, int64_t n_h, int64_t window, bool exclude_same_image, double scale) {
+  using namespace cuda;
+  const WindowGeom g = make_geom(n_theta, n_h, window, offsets);
+  check_attention_inputs(q, k, v, cell, image_id, order);
+  TORCH_CHECK(grad_out.sizes() == q.sizes() && out.sizes() == q.sizes(),
+              "grad_out and out must have the shape of q ", q.sizes(), ", got ",
+              grad_out.sizes(), " and ", out.sizes());
+  TORCH_CHECK(grad_out.scalar_type() == q.scalar_type() && out.scalar_type() == q.scalar_type(),
+              "grad_out and out must have q's dtype ", q.scalar_type(), ", got ",
+              grad_out.scalar_type(), " and ", out.scalar_type());
+  const auto lse_dtype = q.scalar_type() == at::kDouble ? at::kDouble : at::kFloat;
+  check_input(lse, "lse", lse_dtype, 2);
+  TORCH_CHECK(lse.size(0) == q.size(0) && lse.size(1) == q.size(1),
+              "lse must have shape (T, H) = ", q.sizes().slice(0, 2), ", got ", lse.sizes());
+  const c10::cuda::CUDAGuard guard(q.device());
+  const at::Tensor go = grad_out.contiguous(), oc = out.contiguous(), lc = lse.contiguous();
+  const at::Tensor qc = q.contiguous(), kc = k.contiguous(), vc = v.contiguous();
+  const at::Tensor cells = cell.contiguous(), img = image_id.contiguous();
+  const at::Tensor ord = order.contiguous(), offs = offsets.contiguous();
+  const auto opts = q.options().memory_format(at::MemoryFormat::Contiguous);
+  at::Tensor dq = at::empty(q.sizes(), opts);
+  at::Tensor dk = at::empty(q.sizes(), opts);
+  at::Tensor dv = at::empty(q.sizes(), opts);
+  if (q.numel() == 0) return {dq, dk, dv};
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, q.scalar_type(),
+                                  "windowed_attention_bwd_cuda", [&] {
+    dispatch_head_dim(q.size(2), [&](auto e) {
+      launch_bwd<scalar_t, decltype(e)::value>(go, qc, kc, vc, oc, lc, cells, img, ord, offs,
+                                               g, exclude_same_image, scale, dq, dk, dv);
+    });
+  });
+  return {dq, dk, dv};
+}
+
+}  // namespace crossdepth_ops

@@ -1,0 +1,147 @@
+// windowed_attention_fwd: fused cross-image windowed attention, forward (SPEC.md section 4).
+//
+// windowed_attention_fwd_cuda(q, k, v, cell, image_id, order, offsets, n_theta, n_h, window,
+//                             exclude_same_image, scale)
+//   q, k, v   (T, H, C) float64 | float32 | float16 | bfloat16, CUDA, one dtype; C <= 256.
+//   cell      (T,) int64: cell of each token, -1 when invalid.
+//   image_id  (T,) int64; order (T,) int64, offsets (n_cells + 1,) int64: the grid.
+//   n_theta, n_h, window, exclude_same_image: the window (SPEC.md section 3).
+//   scale     float: multiplies <q, k>.
+// Returns
+//   out (T, H, C) q.dtype: softmax-weighted sum of the candidates' values; 0 for an invalid
+//       query or an empty candidate set.
+//   lse (T, H) float32 (float64 for float64 inputs): log-sum-exp of the scaled scores;
+//       -inf where out is 0 for that reason.
+//
+// One warp per (query, head), lanes over C (lane l holds channels l, l + 32, ...). The warp
+// walks the query's window through for_each_candidate, straight from offsets/order: no
+// candidate list, padding, gathered K/V or score matrix is ever stored. Online softmax in the
+// accumulation type (float32, float64 for float64), candidates in canonical order and a
+// fixed-order warp reduction: bit-identical results run to run.
+#include <ATen/ATen.h>
+#include <ATen/Dispatch.h>
+#include <c10/cuda/CUDAGuard.h>
+
+#include <limits>
+
+#include "cuda/attention.cuh"
+#include "cuda/common.cuh"
+#include "ops.h"
+
+namespace crossdepth_ops {
+namespace cuda {
+namespace {
+
+constexpr int kWarpsPerBlock = 8;
+
+// E: channels per lane, a compile-time constant so the per-lane arrays stay in registers.
+template <typename scalar_t, int E>
+__global__ void __launch_bounds__(kWarpsPerBlock* kWarpSize)
+    attention_fwd_kernel(const scalar_t* __restrict__ q, const scalar_t* __restrict__ k,
+                         const scalar_t* __restrict__ v, const int64_t* __restrict__ cell,
+                         const int64_t* __restrict__ image_id,
+                         const int64_t* __restrict__ order,
+                         const int64_t* __restrict__ offsets, int64_t T, int64_t H, int64_t C,
+                         WindowGeom g, bool exclude_same_image,
+                         typename AccType<scalar_t>::type scale, scalar_t* __restrict__ out,
+                         typename AccType<scalar_t>::type* __restrict__ lse) {
+  using acc_t = typename AccType<scalar_t>::type;
+  const int64_t w = static_cast<int64_t>(blockIdx.x) * kWarpsPerBlock + threadIdx.x / kWarpSize;
+  if (w >= T * H) return;  // whole warps leave together: the shuffles below stay full
+  const int lane = threadIdx.x % kWarpSize;
+  const int64_t t = w / H;
+  const int64_t h = w % H;
+  const int64_t row = w * C;  // (t * H + h) * C
+  const int64_t c0 = cell[t];
+
+  acc_t qr[E], acc[E];
+#pragma unroll
+  for (int e = 0; e < E; ++e) {
+    const int64_t c = lane + e * kWarpSize;
+    qr[e] = c < C ? static_cast<acc_t>(q[row + c]) : acc_t(0);
+    acc[e] = acc_t(0);
+  }
+  acc_t m = -std::numeric_limits<acc_t>::infinity();
+  acc_t l = acc_t(0);
+  if (on_grid(c0, g)) {
+    for_each_candidate(c0, image_id[t], exclude_same_image, g, order, offsets, image_id,
+                       [&](int64_t s) {
+                         const int64_t krow = (s * H + h) * C;
+                         acc_t dot = acc_t(0);
+#pragma unroll
+                         for (int e = 0; e < E; ++e) {
+                           const int64_t c = lane + e * kWarpSize;
+                           if (c < C) dot += qr[e] * static_cast<acc_t>(k[krow + c]);
+                         }
+                         const acc_t score = warp_sum(dot) * scale;
+                         const acc_t m_new = score > m ? score : m;
+                         const acc_t corr = exp_acc(m - m_new);  // 0 at the first candidate
+                         const acc_t p = exp_acc(score - m_new);
+                         l = l * corr + p;
+#pragma unroll
+                         for (int e = 0; e < E; ++e) {
+                           const int64_t c = lane + e * kWarpSize;
+                           const acc_t vv = c < C ? static_cast<acc_t>(v[krow + c]) : acc_t(0);
+                           acc[e] = acc[e] * corr + p * vv;
+                         }
+                         m = m_new;
+                       });
+  }
+  const bool any = l > acc_t(0);
+  const acc_t inv_l = any ? acc_t(1) / l : acc_t(0);
+#pragma unroll
+  for (int e = 0; e < E; ++e) {
+    const int64_t c = lane + e * kWarpSize;
+    if (c < C) out[row + c] = static_cast<scalar_t>(acc[e] * inv_l);
+  }
+  if (lane == 0) lse[w] = any ? m + log_acc(l) : -std::numeric_limits<acc_t>::infinity();
+}
+
+template <typename scalar_t, int E>
+void launch_fwd(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
+                const at::Tensor& cell, const at::Tensor& image_id, const at::Tensor& order,
+                const at::Tensor& offsets, const WindowGeom& g, bool exclude_same_image,
+                double scale, at::Tensor& out, at::Tensor& lse) {
+  using acc_t = typename AccType<scalar_t>::type;
+  const int64_t T = q.size(0), H = q.size(1), C = q.size(2);
+  attention_fwd_kernel<scalar_t, E>
+      <<<blocks_for(T * H, kWarpsPerBlock), kWarpsPerBlock * kWarpSize, 0,
+         at::cuda::getCurrentCUDAStream()>>>(
+          q.data_ptr<scalar_t>(), k.data_ptr<scalar_t>(), v.data_ptr<scalar_t>(),
+          cell.data_ptr<int64_t>(), image_id.data_ptr<int64_t>(), order.data_ptr<int64_t>(),
+          offsets.data_ptr<int64_t>(), T, H, C, g, exclude_same_image,
+          static_cast<acc_t>(scale), out.data_ptr<scalar_t>(), lse.data_ptr<acc_t>());
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+}
+
+}  // namespace
+
+}  // namespace cuda
+
+std::tuple<at::Tensor, at::Tensor> windowed_attention_fwd_cuda(
+    const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, const at::Tensor& cell,
+    const at::Tensor& image_id, const at::Tensor& order, const at::Tensor& offsets,
+    int64_t n_theta, int64_t n_h, int64_t window, bool exclude_same_image, double scale) {
+  using namespace cuda;
+  const WindowGeom g = make_geom(n_theta, n_h, window, offsets);
+  check_attention_inputs(q, k, v, cell, image_id, order);
+  const c10::cuda::CUDAGuard guard(q.device());
+  const at::Tensor qc = q.contiguous(), kc = k.contiguous(), vc = v.contiguous();
+  const at::Tensor cells = cell.contiguous(), img = image_id.contiguous();
+  const at::Tensor ord = order.contiguous(), offs = offsets.contiguous();
+  const int64_t T = q.size(0), H = q.size(1), C = q.size(2);
+  const auto lse_dtype = q.scalar_type() == at::kDouble ? at::kDouble : at::kFloat;
+  at::Tensor out = at::empty({T, H, C}, q.options().memory_format(at::MemoryFormat::Contiguous));
+  at::Tensor lse = at::empty({T, H}, q.options().dtype(lse_dtype));
+  if (T * H == 0) return {out, lse};
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, q.scalar_type(),
+                                  "windowed_attention_fwd_cuda", [&] {
+    dispatch_head_dim(C, [&](auto e) {
+      launch_fwd<scalar_t, decltype(e)::value>(qc, kc, vc, cells, img, ord, offs, g,
+                                               exclude_same_image, scale, out, lse);
+    });
+  });
+  return {out, lse};
+}
+
+}  // namespace crossdepth_ops

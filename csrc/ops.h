@@ -1,0 +1,43 @@
+// Host entry points of the CUDA kernels, one per op; each is defined (and documented
+// argument by argument) in csrc/cuda/<op>.cu and registered in csrc/register.cpp as
+// crossdepth_ops::cuda_<op>. The contract is docs/backends.md; the semantics SPEC.md.
+#pragma once
+
+#include <ATen/core/Tensor.h>
+
+#include <cstdint>
+#include <optional>
+#include <tuple>
+
+namespace crossdepth_ops {
+
+std::tuple<at::Tensor, at::Tensor> cylinder_bin_cuda(const at::Tensor& points,
+                                                     const at::Tensor& frame_id,
+                                                     const at::Tensor& valid,
+                                                     const std::optional<at::Tensor>& h_range,
+                                                     int64_t n_frames, int64_t n_theta,
+                                                     int64_t n_h);
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> bucket_sort_cuda(const at::Tensor& cell,
+                                                                int64_t n_cells);
+
+std::tuple<at::Tensor, at::Tensor> window_neighbors_cuda(const at::Tensor& cell,
+                                                         const at::Tensor& image_id,
+                                                         const at::Tensor& order,
+                                                         const at::Tensor& offsets,
+                                                         int64_t n_theta, int64_t n_h,
+                                                         int64_t window,
+                                                         bool exclude_same_image);
+
+std::tuple<at::Tensor, at::Tensor> windowed_attention_fwd_cuda(
+    const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, const at::Tensor& cell,
+    const at::Tensor& image_id, const at::Tensor& order, const at::Tensor& offsets,
+    int64_t n_theta, int64_t n_h, int64_t window, bool exclude_same_image, double scale);
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> windowed_attention_bwd_cuda(
+    const at::Tensor& grad_out, const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
+    const at::Tensor& out, const at::Tensor& lse, const at::Tensor& cell,
+    const at::Tensor& image_id, const at::Tensor& order, const at::Tensor& offsets,
+    int64_t n_theta, int64_t n_h, int64_t window, bool exclude_same_image, double scale);
+
+}  // namespace crossdepth_ops

@@ -1,0 +1,44 @@
+#!/usr/bin/env bash
+# CI build check of the C++/CUDA extension: compile and link crossdepth_ops._C against a
+# CUDA build of torch (no GPU needed). Idempotent: reuses the venv and ninja's object files.
+#
+#   scripts/build_cuda_check.sh
+#
+# Environment (defaults in brackets):
+#   CUDA_VENV             venv holding the CUDA torch [/work/venv-cu]; created when missing
+#   CUDA_TORCH_VERSION    torch version installed into a new venv [2.14.1]
+#   CUDA_HOME             CUDA toolkit with nvcc [/usr/local/cuda-13.0]
+#   TORCH_CUDA_ARCH_LIST  targets ["8.0;9.0"]
+#   MAX_JOBS              parallel compile jobs [2]
+set -euo pipefail
+
+start=$(date +%s)
+repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+venv=${CUDA_VENV:-/work/venv-cu}
+export CUDA_HOME=${CUDA_HOME:-/usr/local/cuda-13.0}
+export PATH="$CUDA_HOME/bin:$PATH"
+export TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-8.0;9.0}
+export MAX_JOBS=${MAX_JOBS:-2}
+
+if [ ! -x "$venv/bin/python" ]; then
+  python3 -m venv "$venv"
+fi
+if ! "$venv/bin/python" -c "import torch, sys; sys.exit(torch.version.cuda is None)" 2>/dev/null; then
+  "$venv/bin/pip" install "torch==${CUDA_TORCH_VERSION:-2.14.1}" numpy ninja setuptools wheel pytest
+fi
+
+cd "$repo"
+# A separate build folder per venv keeps the lead's CPU build (if any) untouched.
+"$venv/bin/python" setup.py build_ext --build-temp build/cuda-check-temp \
+  --build-lib build/cuda-check-lib
+so=$(ls build/cuda-check-lib/crossdepth_ops/_C*.so)
+# Link check: load the library and find the five operators.
+"$venv/bin/python" - "$so" <<'PY'
+import sys
+import torch
+torch.ops.load_library(sys.argv[1])
+for name in ("cylinder_bin", "bucket_sort", "window_neighbors", "windowed_attention_fwd",
+             "windowed_attention_bwd"):
+    print(getattr(torch.ops.crossdepth_ops, "cuda_" + name).default._schema)
+PY
+echo "build_cuda_check: OK ($so, $(( $(date +%s) - start )) s, arch ${TORCH_CUDA_ARCH_LIST})"
