@@ -5,7 +5,7 @@
 #   scripts/build_cuda_check.sh
 #
 # Environment (defaults in brackets):
-#   CUDA_VENV             venv holding the CUDA torch [/work/venv-cu]; created when missing
+#   CUDA_VENV             venv holding the CUDA torch [<repo>/.venv-cuda]; created when missing
 #   CUDA_TORCH_VERSION    torch version installed into a new venv [2.14.1]
 #   CUDA_HOME             CUDA toolkit with nvcc [/usr/local/cuda-13.0]
 #   TORCH_CUDA_ARCH_LIST  targets ["8.0;9.0"]
@@ -14,7 +14,7 @@ set -euo pipefail
 
 start=$(date +%s)
 repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
-venv=${CUDA_VENV:-/work/venv-cu}
+venv=${CUDA_VENV:-$repo/.venv-cuda}
 export CUDA_HOME=${CUDA_HOME:-/usr/local/cuda-13.0}
 export PATH="$CUDA_HOME/bin:$PATH"
 export TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-8.0;9.0}
