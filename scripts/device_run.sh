@@ -3,6 +3,8 @@
 # sanitizers and the benchmark report, and leave everything under $OUT.
 #   bash scripts/device_run.sh [build] [test] [sanitize] [timing] [bench] [model]   (default: all)
 #   TESTS  the test paths to run on the GPU (default tests/test_cuda_backend.py)
+#   BENCH_ARGS  extra arguments of benchmarks.report (e.g. --configs paper,4x)
+#   T_BUILD, T_TEST, T_SANITIZE, T_TIMING, T_BENCH, T_MODEL  per-stage time limits [s]
 # Files: $OUT/device_run.tar.gz (all logs, JSON, plots) and $OUT/summary.txt.
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -24,37 +26,38 @@ $PY -c "import torch; print('torch', torch.__version__, 'cuda', torch.version.cu
 
 if has build; then
     t0=$(date +%s)
-    if MAX_JOBS=${MAX_JOBS:-16} $PY setup.py build_ext --inplace > "$LOG/build.log" 2>&1; then
+    if MAX_JOBS=${MAX_JOBS:-16} timeout "${T_BUILD:-300}" $PY setup.py build_ext --inplace > "$LOG/build.log" 2>&1; then
         summary "build ok in $(( $(date +%s) - t0 )) s"
     else
         summary "build FAILED"; tail -40 "$LOG/build.log"
     fi
 fi
 if has test; then
-    $PY -m pytest -q -p no:cacheprovider ${TESTS:-tests/test_cuda_backend.py} --timeout=300 \
+    timeout "${T_TEST:-400}" $PY -m pytest -q -p no:cacheprovider ${TESTS:-tests/test_cuda_backend.py} --timeout=120 \
         --junitxml="$LOG/tests.xml" > "$LOG/tests.log" 2>&1
     summary "tests rc=$? $(tail -1 "$LOG/tests.log")"
     grep -E "^(FAILED|ERROR)" "$LOG/tests.log" | head -20
 fi
 if has sanitize && [ -f scripts/sanitize.py ]; then
     for tool in memcheck racecheck; do
-        compute-sanitizer --tool "$tool" --error-exitcode 9 $PY scripts/sanitize.py \
+        timeout "${T_SANITIZE:-120}" compute-sanitizer --tool "$tool" --error-exitcode 9 $PY scripts/sanitize.py \
             > "$LOG/sanitize_$tool.log" 2>&1
         summary "sanitize $tool rc=$? $(grep -E 'ERROR SUMMARY' "$LOG/sanitize_$tool.log" | tail -1)"
     done
 fi
 if has timing; then
-    OUT=$LOG $PY benchmarks/cuda_timing.py > "$LOG/timing.log" 2>&1
+    OUT=$LOG timeout "${T_TIMING:-120}" $PY benchmarks/cuda_timing.py > "$LOG/timing.log" 2>&1
     summary "timing rc=$?"
     tail -5 "$LOG/timing.log"
 fi
 if has bench; then
-    $PY -m benchmarks.report --device cuda --out "$LOG" > "$LOG/report.log" 2>&1
+    # shellcheck disable=SC2086
+    timeout "${T_BENCH:-540}" $PY -m benchmarks.report --device cuda --out "$LOG" --no-progress ${BENCH_ARGS:-} > "$LOG/report.log" 2>&1
     summary "report rc=$?"
     tail -60 "$LOG/report.log"
 fi
 if has model && [ -f benchmarks/bench_model_memory.py ]; then
-    $PY -m benchmarks.bench_model_memory --out "$LOG/model_memory.json" > "$LOG/model_memory.log" 2>&1
+    timeout "${T_MODEL:-120}" $PY -m benchmarks.bench_model_memory --out "$LOG/model_memory.json" > "$LOG/model_memory.log" 2>&1
     summary "model memory rc=$?"
     tail -20 "$LOG/model_memory.log"
 fi
