@@ -17,6 +17,7 @@ PY=${PY:-python3}
 stages=("$@")
 [ ${#stages[@]} -eq 0 ] && stages=(build test sanitize timing bench model)
 summary() { echo "$*" | tee -a "$OUT/summary.txt"; }
+pack() { tar -czf "$OUT/device_run.tar.gz" -C "$OUT" run; }
 has() { local s; for s in "${stages[@]}"; do [ "$s" = "$1" ] && return 0; done; return 1; }
 
 summary "date $(date -u +%FT%TZ)"
@@ -37,6 +38,7 @@ if has test; then
         --junitxml="$LOG/tests.xml" > "$LOG/tests.log" 2>&1
     summary "tests rc=$? $(tail -1 "$LOG/tests.log")"
     grep -E "^(FAILED|ERROR)" "$LOG/tests.log" | head -20
+    pack
 fi
 if has sanitize && [ -f scripts/sanitize.py ]; then
     for tool in memcheck racecheck; do
@@ -44,22 +46,25 @@ if has sanitize && [ -f scripts/sanitize.py ]; then
             > "$LOG/sanitize_$tool.log" 2>&1
         summary "sanitize $tool rc=$? $(grep -E 'ERROR SUMMARY' "$LOG/sanitize_$tool.log" | tail -1)"
     done
+    pack
 fi
 if has timing; then
     OUT=$LOG timeout "${T_TIMING:-120}" $PY benchmarks/cuda_timing.py > "$LOG/timing.log" 2>&1
     summary "timing rc=$?"
     tail -5 "$LOG/timing.log"
+    pack
 fi
 if has bench; then
     # shellcheck disable=SC2086
     timeout "${T_BENCH:-540}" $PY -m benchmarks.report --device cuda --out "$LOG" --no-progress ${BENCH_ARGS:-} > "$LOG/report.log" 2>&1
     summary "report rc=$?"
     tail -60 "$LOG/report.log"
+    pack
 fi
 if has model && [ -f benchmarks/bench_model_memory.py ]; then
     timeout "${T_MODEL:-120}" $PY -m benchmarks.bench_model_memory --out "$LOG/model_memory.json" > "$LOG/model_memory.log" 2>&1
     summary "model memory rc=$?"
     tail -20 "$LOG/model_memory.log"
 fi
-tar -czf "$OUT/device_run.tar.gz" -C "$OUT" run
+pack
 cat "$OUT/summary.txt"
