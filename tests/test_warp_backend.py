@@ -198,6 +198,41 @@ def test_standard_head_shape(device):
     check_attention(tuple(a.to(device) if isinstance(a, torch.Tensor) else a for a in args), 8, 48)
 
 
+@pytest.mark.parametrize("head_dim", [16, 48])
+def test_specialised_kernels_on_paper_rig(head_dim):
+    """The CPU kernels specialised for C (SPECIALISED_HEAD_DIMS) on the paper rig, where the
+    launches are split over two threads: against the reference, and bit-identical to the same
+    kernels run on one thread."""
+    attention = sys.modules["crossdepth_ops.backends.warp.windowed_attention"]
+    assert head_dim in attention.SPECIALISED_HEAD_DIMS
+    points, image_id, frame_id = make_rig("paper", seed=5).packed()
+    cell, _ = warp_backend.cylinder_bin(
+        points, frame_id, torch.ones_like(image_id, dtype=torch.bool), None, 1, 360, 128
+    )
+    order, offsets, _ = warp_backend.bucket_sort(cell, 360 * 128)
+    grid_args = (cell, image_id, order, offsets, 360, 128, 5, True)
+    check_attention(grid_args, 2, head_dim, seed=1)
+
+    g = torch.Generator().manual_seed(2)
+    q, k, v, d_out = (torch.randn(cell.shape[0], 3, head_dim, generator=g) for _ in range(4))
+
+    def run() -> list[torch.Tensor]:
+        out, lse = warp_backend.windowed_attention_fwd(q, k, v, *grid_args, 0.3)
+        grads = warp_backend.windowed_attention_bwd(d_out, q, k, v, out, lse, *grid_args, 0.3)
+        return [out, lse, *grads]
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        split = run()
+        torch.set_num_threads(1)
+        serial = run()
+    finally:
+        torch.set_num_threads(threads)
+    for a, b in zip(split, serial, strict=True):
+        assert torch.equal(a.view(torch.uint8), b.view(torch.uint8))
+
+
 # ----------------------------------------------------------------------------- edge cases
 
 

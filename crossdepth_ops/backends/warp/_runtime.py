@@ -12,6 +12,7 @@ synchronisation.
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import functools
 import importlib.util
@@ -75,13 +76,15 @@ def float_types(wp: ModuleType) -> dict[torch.dtype, Any]:
     return {torch.float32: wp.float32, torch.float64: wp.float64}
 
 
-def wrap(tensor: torch.Tensor) -> Any:
+def wrap(tensor: torch.Tensor, dtype: Any = None) -> Any:
     """Zero-copy Warp view of a torch tensor, without a gradient (autograd is torch's business).
 
-    Returns the light-weight array descriptor rather than a ``wp.array``: it is what a launch
-    needs, and building it costs a fraction of a ``wp.array``.
+    ``dtype`` (a Warp vector or matrix type) turns the tensor's trailing dims into elements of
+    that type; None keeps the tensor's scalar type. Returns the light-weight array descriptor
+    rather than a ``wp.array``: it is what a launch needs, and building it costs a fraction of
+    a ``wp.array``.
     """
-    return warp().from_torch(tensor, requires_grad=False, return_ctype=True)
+    return warp().from_torch(tensor, dtype=dtype, requires_grad=False, return_ctype=True)
 
 
 @functools.cache
@@ -103,6 +106,50 @@ def launch(
         wp.launch(kernel, dim=dim, inputs=inputs, stream=_current_stream(device))
     else:
         wp.launch(kernel, dim=dim, inputs=inputs, device=_warp_device(device))
+
+
+MIN_TOKENS_PER_PART = 2048
+"""Smallest range of tokens that ``launch_parallel`` gives a thread of its own."""
+
+_pool: concurrent.futures.ThreadPoolExecutor | None = None
+_pool_size = 0
+_launched: set[int] = set()  # ids of the kernels that launch_parallel has launched before
+
+
+def launch_parallel(kernel: Any, n: int, args: Sequence[Any], device: torch.device) -> None:
+    """Launch a token-range kernel over tokens [0, n), split over torch's CPU threads.
+
+    Warp runs a CPU launch on the calling thread alone, so on the CPU this splits [0, n) into
+    up to ``torch.get_num_threads()`` contiguous ranges (at least MIN_TOKENS_PER_PART tokens
+    each) and launches them concurrently from a thread pool: Warp's launch releases the GIL
+    while the kernel runs. ``kernel`` takes ``first: int`` as its first parameter and handles
+    token ``first + wp.tid()``; each token must be written by its own thread only, so the split
+    changes no result bit. The first launch of a kernel runs its ranges one after the other,
+    so that Warp loads the kernel's module once, on this thread. On CUDA: one launch.
+    """
+    inputs = [wrap(a) if isinstance(a, torch.Tensor) else a for a in args]
+    n_parts = max(1, min(torch.get_num_threads(), n // MIN_TOKENS_PER_PART))
+    if device.type == "cuda" or n_parts == 1:
+        launch(kernel, n, [0, *inputs], device)
+        return
+    bounds = [n * i // n_parts for i in range(n_parts + 1)]
+    parts = [(bounds[i], bounds[i + 1] - bounds[i]) for i in range(n_parts)]
+    if id(kernel) not in _launched:
+        for first, count in parts:
+            launch(kernel, count, [first, *inputs], device)
+        _launched.add(id(kernel))
+        return
+    global _pool, _pool_size
+    if _pool_size < n_parts - 1:
+        _pool = concurrent.futures.ThreadPoolExecutor(n_parts - 1, "crossdepth_ops_warp")
+        _pool_size = n_parts - 1
+    futures = [
+        _pool.submit(launch, kernel, count, [first, *inputs], device) for first, count in parts[1:]
+    ]
+    first, count = parts[0]
+    launch(kernel, count, [first, *inputs], device)
+    for future in futures:
+        future.result()
 
 
 _streams: dict[torch.device, Any] = {}

@@ -8,6 +8,10 @@ accumulator lives in the output row itself (out[t, h, :], dq/dk/dv[t, h, :] in t
 so any C works without a compile-time maximum. Arithmetic is in the input dtype (float32 or
 float64), which is SPEC's accumulation dtype for both.
 
+On the CPU, C in SPECIALISED_HEAD_DIMS takes kernels compiled for that C (``_row_kernels``:
+rows as fixed-size Warp matrices, SIMD row arithmetic), launched over token ranges on torch's
+CPU threads (``_runtime.launch_parallel``); other C run the generic kernels below.
+
 Backward (KERNELS.md): D_t = <dO_t, O_t> first, then one kernel per (token x, head group) walks x's
 window once and, for every candidate y, adds the query-side term of x (y as key) to dQ_x and
 the key-side terms of x (y as query, P_yx = exp(scale <q_y, k_x> - lse_y)) to dK_x and dV_x.
@@ -201,6 +205,9 @@ def _kernels() -> SimpleNamespace:
                             add_row(dv, x, h, p_yx, grad_out, y)
 
     kernels = SimpleNamespace(attention_fwd={}, attention_delta={}, attention_bwd={})
+    # the main module's specialised kernels: defined before its first load, so it loads once
+    for head_dim in PRELOADED_HEAD_DIMS:
+        _row_kernels(head_dim)
     for torch_dtype, real in _runtime.float_types(wp).items():
         rows, vectors = wp.array3d(dtype=real), wp.array2d(dtype=real)
         kernels.attention_fwd[torch_dtype] = wp.overload(
@@ -236,9 +243,239 @@ def _kernels() -> SimpleNamespace:
     return kernels
 
 
+ROW_LANES = 8
+"""Width of the lane vectors of a row in the specialised kernels (see ``_row_kernels``)."""
+
+SPECIALISED_HEAD_DIMS = (16, 32, 48, 64, 96, 128)
+"""Head dims C with CPU kernels specialised at compile time; every other C (and CUDA) runs the
+generic kernels. Each C is compiled on its first use (about a second per C on 2 cores)."""
+
+PRELOADED_HEAD_DIMS = (48,)
+"""Specialised C compiled into this op's main Warp module, so that ``warm_cache()`` covers them;
+the other specialised C each get a module of their own (adding them to the main module would
+change its hash and recompile it)."""
+
+
+@functools.cache
+def _row_kernels(head_dim: int) -> SimpleNamespace:
+    """CPU kernels for one head dim C in SPECIALISED_HEAD_DIMS, float32 and float64 overloads.
+
+    A (q, k, v, ...) row [t, h, :] is one (C / ROW_LANES, ROW_LANES) Warp matrix, so every row
+    operation is a fixed-length loop over eight-wide lane vectors: LLVM turns those into SIMD
+    instructions, and a dot product keeps ROW_LANES independent partial sums (the generic
+    kernels' runtime-length, strided element loops run scalar). Same algorithm and one-writer
+    backward as the generic kernels, plus one skip: the backward recognises a token without
+    candidates by lse = -inf (the forward's value exactly for an empty candidate set) and
+    writes its zero gradients without walking its window (66% of the paper rig's tokens).
+    """
+    wp = _runtime.warp()
+    funcs = window_funcs()
+    window_rows, row_segment, is_candidate = (
+        funcs.window_rows,
+        funcs.row_segment,
+        funcs.is_candidate,
+    )
+    module = __name__ if head_dim in PRELOADED_HEAD_DIMS else f"{__name__}_c{head_dim}"
+    n_chunks = head_dim // ROW_LANES
+
+    @wp.func(module=module)
+    def row_dot(a: Any, b: Any):
+        """<a, b> of two rows: ROW_LANES partial sums over the chunks, then across the lanes."""
+        prod = wp.cw_mul(a, b)
+        acc = prod[0]
+        for i in range(1, n_chunks):
+            acc = acc + prod[i]
+        return ((acc[0] + acc[4]) + (acc[2] + acc[6])) + ((acc[1] + acc[5]) + (acc[3] + acc[7]))
+
+    @wp.kernel(enable_backward=False, module=module)
+    def attention_fwd(
+        first: int,
+        q: wp.array2d(dtype=Any),
+        k: wp.array2d(dtype=Any),
+        v: wp.array2d(dtype=Any),
+        cell: wp.array(dtype=wp.int64),
+        image_id: wp.array(dtype=wp.int64),
+        order: wp.array(dtype=wp.int64),
+        offsets: wp.array(dtype=wp.int64),
+        n_theta: int,
+        n_h: int,
+        r: int,
+        exclude_same_image: bool,
+        scale: Any,
+        out: wp.array2d(dtype=Any),
+        lse: wp.array2d(dtype=Any),
+        total: wp.array2d(dtype=Any),
+    ):
+        """Online softmax over S(t), all heads per window walk.
+
+        While walking, lse[t, h] holds the running maximum and total[t, h] the sum of
+        exp(s - running maximum); out[t, h] accumulates the weighted values.
+        """
+        t = first + wp.tid()
+        n_heads = q.shape[1]
+        zero = type(scale)(0.0)
+        for h in range(n_heads):
+            out[t, h] = out.dtype()
+            lse[t, h] = type(scale)(-wp.inf)
+            total[t, h] = zero
+        cell_t = cell[t]
+        if cell_t < wp.int64(0):
+            return
+        frame_base, row_first, row_last, u = window_rows(cell_t, n_theta, n_h, r)
+        for row in range(row_first, row_last + 1):
+            for segment in range(2):
+                begin, end = row_segment(frame_base, row, u, r, n_theta, segment)
+                for p in range(int(offsets[begin]), int(offsets[end])):
+                    j = int(order[p])
+                    if is_candidate(t, j, image_id, exclude_same_image):
+                        for h in range(n_heads):
+                            s = scale * row_dot(q[t, h], k[j, h])
+                            running_max = lse[t, h]
+                            if s > running_max:
+                                # the maximum moved: rescale (exp(-inf) = 0 at the first one)
+                                correction = wp.exp(running_max - s)
+                                total[t, h] = total[t, h] * correction
+                                out[t, h] = out[t, h] * correction
+                                lse[t, h] = s
+                                running_max = s
+                            weight = wp.exp(s - running_max)
+                            total[t, h] = total[t, h] + weight
+                            out[t, h] = out[t, h] + weight * v[j, h]
+        for h in range(n_heads):
+            if total[t, h] > zero:
+                out[t, h] = out[t, h] * (type(scale)(1.0) / total[t, h])
+                lse[t, h] = lse[t, h] + wp.log(total[t, h])
+
+    @wp.kernel(enable_backward=False, module=module)
+    def attention_delta(
+        first: int,
+        grad_out: wp.array2d(dtype=Any),
+        out: wp.array2d(dtype=Any),
+        lse: wp.array2d(dtype=Any),
+        delta: wp.array2d(dtype=Any),
+    ):
+        """delta[t, h] = <dO[t, h], O[t, h]>; 0 without candidates (lse = -inf: never read)."""
+        t = first + wp.tid()
+        for h in range(out.shape[1]):
+            if lse[t, h] == type(lse[t, h])(-wp.inf):
+                delta[t, h] = type(lse[t, h])(0.0)
+            else:
+                delta[t, h] = row_dot(grad_out[t, h], out[t, h])
+
+    @wp.kernel(enable_backward=False, module=module)
+    def attention_bwd(
+        first: int,
+        grad_out: wp.array2d(dtype=Any),
+        q: wp.array2d(dtype=Any),
+        k: wp.array2d(dtype=Any),
+        v: wp.array2d(dtype=Any),
+        lse: wp.array2d(dtype=Any),
+        delta: wp.array2d(dtype=Any),
+        cell: wp.array(dtype=wp.int64),
+        image_id: wp.array(dtype=wp.int64),
+        order: wp.array(dtype=wp.int64),
+        offsets: wp.array(dtype=wp.int64),
+        n_theta: int,
+        n_h: int,
+        r: int,
+        exclude_same_image: bool,
+        scale: Any,
+        dq: wp.array2d(dtype=Any),
+        dk: wp.array2d(dtype=Any),
+        dv: wp.array2d(dtype=Any),
+    ):
+        """dq[x, h] over x's candidates as keys; dk[x, h], dv[x, h] over them as queries.
+
+        lse[x, 0] = -inf means S(x) is empty, so x is nobody's candidate either (the relation
+        is symmetric) and all its gradients are zero.
+        """
+        x = first + wp.tid()
+        n_heads = q.shape[1]
+        for h in range(n_heads):
+            dq[x, h] = dq.dtype()
+            dk[x, h] = dk.dtype()
+            dv[x, h] = dv.dtype()
+        cell_x = cell[x]
+        if cell_x < wp.int64(0) or lse[x, 0] == type(scale)(-wp.inf):
+            return
+        frame_base, row_first, row_last, u = window_rows(cell_x, n_theta, n_h, r)
+        for row in range(row_first, row_last + 1):
+            for segment in range(2):
+                begin, end = row_segment(frame_base, row, u, r, n_theta, segment)
+                for p in range(int(offsets[begin]), int(offsets[end])):
+                    y = int(order[p])
+                    if is_candidate(x, y, image_id, exclude_same_image):
+                        for h in range(n_heads):
+                            # x as the query, y as its key
+                            k_y = k[y, h]
+                            p_xy = wp.exp(scale * row_dot(q[x, h], k_y) - lse[x, h])
+                            ds_xy = scale * p_xy * (row_dot(grad_out[x, h], v[y, h]) - delta[x, h])
+                            dq[x, h] = dq[x, h] + ds_xy * k_y
+                            # y as the query, x as its key
+                            grad_out_y = grad_out[y, h]
+                            p_yx = wp.exp(scale * row_dot(q[y, h], k[x, h]) - lse[y, h])
+                            ds_yx = scale * p_yx * (row_dot(grad_out_y, v[x, h]) - delta[y, h])
+                            dk[x, h] = dk[x, h] + ds_yx * q[y, h]
+                            dv[x, h] = dv[x, h] + p_yx * grad_out_y
+
+    kernels = SimpleNamespace(row_types={}, attention_fwd={}, attention_delta={}, attention_bwd={})
+    for torch_dtype, real in _runtime.float_types(wp).items():
+        row_type = wp.types.matrix(shape=(n_chunks, ROW_LANES), dtype=real)
+        rows, vectors = wp.array2d(dtype=row_type), wp.array2d(dtype=real)
+        kernels.row_types[torch_dtype] = row_type
+        kernels.attention_fwd[torch_dtype] = wp.overload(
+            attention_fwd,
+            {
+                "q": rows,
+                "k": rows,
+                "v": rows,
+                "scale": real,
+                "out": rows,
+                "lse": vectors,
+                "total": vectors,
+            },
+        )
+        kernels.attention_delta[torch_dtype] = wp.overload(
+            attention_delta, {"grad_out": rows, "out": rows, "lse": vectors, "delta": vectors}
+        )
+        kernels.attention_bwd[torch_dtype] = wp.overload(
+            attention_bwd,
+            {
+                "grad_out": rows,
+                "q": rows,
+                "k": rows,
+                "v": rows,
+                "lse": vectors,
+                "delta": vectors,
+                "scale": real,
+                "dq": rows,
+                "dk": rows,
+                "dv": rows,
+            },
+        )
+    return kernels
+
+
 def _heads_per_thread(device: torch.device, n_heads: int) -> int:
     """All heads in one thread on the CPU (one window walk per token), one head per CUDA thread."""
     return 1 if device.type == "cuda" else n_heads
+
+
+def _specialised(q: torch.Tensor) -> SimpleNamespace | None:
+    """The specialised kernels for q's head dim on the CPU, or None (generic kernels)."""
+    n_heads, head_dim = q.shape[1:]
+    if q.device.type != "cpu" or head_dim not in SPECIALISED_HEAD_DIMS or n_heads == 0:
+        return None
+    if head_dim in PRELOADED_HEAD_DIMS:
+        _kernels()  # completes the main module before its first load (see _kernels)
+    return _row_kernels(head_dim)
+
+
+def _as_rows(tensor: torch.Tensor, row_type: Any) -> Any:
+    """Zero-copy view of a contiguous (T, H, C) tensor as a (T, H) Warp array of row matrices."""
+    n_tokens, n_heads, head_dim = tensor.shape
+    shape = (n_tokens, n_heads, head_dim // ROW_LANES, ROW_LANES)
+    return _runtime.wrap(tensor.view(shape), row_type)
 
 
 def _check_dtype(q: torch.Tensor) -> None:
@@ -280,6 +517,22 @@ def windowed_attention_fwd(
     _check_dtype(q)
     n_tokens, n_heads, head_dim = q.shape
     device = q.device
+    r = (window - 1) // 2
+    rows = _specialised(q)
+    if rows is not None:
+        row_type = rows.row_types[q.dtype]
+        out = torch.empty((n_tokens, n_heads, head_dim), dtype=q.dtype, device=device)
+        lse = torch.empty((n_tokens, n_heads), dtype=q.dtype, device=device)
+        total = torch.empty((n_tokens, n_heads), dtype=q.dtype, device=device)
+        q_rows, k_rows, v_rows, out_rows = (_as_rows(t, row_type) for t in (q, k, v, out))
+        _runtime.launch_parallel(
+            rows.attention_fwd[q.dtype],
+            n_tokens,
+            [q_rows, k_rows, v_rows, cell, image_id, order, offsets, n_theta, n_h, r]
+            + [exclude_same_image, scale, out_rows, lse, total],
+            device,
+        )
+        return out, lse
     heads_per_thread = _heads_per_thread(device, n_heads)
     out = torch.empty((n_tokens, n_heads, head_dim), dtype=q.dtype, device=device)
     lse = torch.empty((n_tokens, n_heads), dtype=q.dtype, device=device)
@@ -342,9 +595,15 @@ def windowed_attention_bwd(
         TypeError: for float16/bfloat16 inputs.
     """
     _check_dtype(q)
-    kernels = _kernels()
     device = q.device
     n_tokens, n_heads, head_dim = q.shape
+    rows = _specialised(q)
+    if rows is not None:
+        return _rows_bwd(
+            rows, grad_out, q, k, v, out, lse, cell, image_id, order, offsets,
+            n_theta, n_h, window, exclude_same_image, scale,
+        )  # fmt: skip
+    kernels = _kernels()
     delta = torch.empty((n_tokens, n_heads), dtype=q.dtype, device=device)
     _runtime.launch(
         kernels.attention_delta[q.dtype], (n_tokens, n_heads), [grad_out, out, delta], device
@@ -377,6 +636,47 @@ def windowed_attention_bwd(
             dk,
             dv,
         ],
+        device,
+    )
+    return dq, dk, dv
+
+
+def _rows_bwd(
+    rows: SimpleNamespace,
+    grad_out: torch.Tensor,
+    q: torch.Tensor,
+    k: torch.Tensor,
+    v: torch.Tensor,
+    out: torch.Tensor,
+    lse: torch.Tensor,
+    cell: torch.Tensor,
+    image_id: torch.Tensor,
+    order: torch.Tensor,
+    offsets: torch.Tensor,
+    n_theta: int,
+    n_h: int,
+    window: int,
+    exclude_same_image: bool,
+    scale: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """windowed_attention_bwd through the specialised kernels ``rows`` (same arguments)."""
+    device = q.device
+    n_tokens, n_heads, _ = q.shape
+    row_type = rows.row_types[q.dtype]
+    grad_out_rows, q_rows, k_rows, v_rows, out_rows = (
+        _as_rows(t, row_type) for t in (grad_out, q, k, v, out)
+    )
+    delta = torch.empty((n_tokens, n_heads), dtype=q.dtype, device=device)
+    _runtime.launch_parallel(
+        rows.attention_delta[q.dtype], n_tokens, [grad_out_rows, out_rows, lse, delta], device
+    )
+    dq, dk, dv = (torch.empty_like(q) for _ in range(3))
+    _runtime.launch_parallel(
+        rows.attention_bwd[q.dtype],
+        n_tokens,
+        [grad_out_rows, q_rows, k_rows, v_rows, lse, delta, cell, image_id, order, offsets]
+        + [n_theta, n_h, (window - 1) // 2, exclude_same_image, scale]
+        + [_as_rows(t, row_type) for t in (dq, dk, dv)],
         device,
     )
     return dq, dk, dv
