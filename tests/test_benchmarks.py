@@ -1,0 +1,59 @@
+"""The benchmark helpers that decide what the report compares: counts, Flex blocks, a run."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+import crossdepth_ops as cdo
+from benchmarks import common, report
+from crossdepth_ops.rigs import make_rig
+
+
+@pytest.fixture(scope="module")
+def paper_grid():
+    points, image_id, frame_id = make_rig("paper").packed()
+    return cdo.build_grid(points, image_id, frame_id=frame_id, backend="torch")
+
+
+def test_candidate_counts_match_window_neighbors(paper_grid):
+    nbr_offsets, _ = cdo.window_neighbors(paper_grid, backend="torch")
+    counts = common.candidate_counts(paper_grid)
+    assert torch.equal(counts.to(torch.int64), nbr_offsets.diff())
+    assert counts.sum() > 0
+
+
+def test_flex_blocks_from_offsets_cover_every_pair(paper_grid):
+    block = 128
+    t = paper_grid.n_tokens
+    t_pad = -(-t // block) * block
+    kv_num, kv_idx = common.kv_blocks_from_offsets(paper_grid, t_pad, block)
+    covered = set()
+    for qb in range(kv_num.shape[0]):
+        covered.update((qb, int(kb)) for kb in kv_idx[qb, : int(kv_num[qb])])
+    position = torch.empty_like(paper_grid.order)
+    position[paper_grid.order] = torch.arange(t)
+    nbr_offsets, nbr_index = cdo.window_neighbors(paper_grid, backend="torch")
+    query = torch.repeat_interleave(torch.arange(t), nbr_offsets.diff())
+    needed = set(zip((position[query] // block).tolist(),
+                     (position[nbr_index] // block).tolist()))
+    assert needed and needed <= covered
+    # The blocks are a sparse subset, not everything.
+    assert len(covered) < (t_pad // block) ** 2 / 2
+
+
+def test_report_runs_on_cpu_and_exact_methods_agree(tmp_path):
+    code = report.main([
+        "--device", "cpu", "--configs", "paper", "--repeats", "1", "--warmup", "1",
+        "--methods", "ours[torch],sdpa_masked", "--out", str(tmp_path), "--no-progress",
+    ])
+    assert code in (0, None)
+    (path,) = tmp_path.glob("report_cpu_*.json")
+    result = json.loads(path.read_text())
+    rows = [r for r in result["rows"] if r.get("time_s") is not None]
+    assert {r["method"] for r in rows} >= {"ours[torch]", "sdpa_masked"}
+    assert list(tmp_path.glob("*_time.png")) and list(tmp_path.glob("*.md"))
+    diffs = [r["max_rel_diff"] for r in rows if isinstance(r.get("max_rel_diff"), float)]
+    assert diffs and max(diffs) < 1e-5
