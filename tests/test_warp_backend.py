@@ -233,6 +233,44 @@ def test_specialised_kernels_on_paper_rig(head_dim):
         assert torch.equal(a.view(torch.uint8), b.view(torch.uint8))
 
 
+def test_launches_on_torch_openmp_threads_match_thread_pool(monkeypatch):
+    """launch_parallel on torch's OpenMP team (where torch runs on libgomp) gives the bits of
+    the thread-pool fallback, and a failing launch in the team raises on the caller."""
+    runtime = sys.modules["crossdepth_ops.backends.warp._runtime"]
+    openmp = runtime._openmp()
+    if sys.platform == "linux" and "backend: OpenMP" in torch.__config__.parallel_info():
+        assert openmp is not None
+    if openmp is None:
+        pytest.skip("torch does not run on GNU OpenMP here")
+    points, image_id, frame_id = make_rig("paper", seed=6).packed()
+    cell, _ = warp_backend.cylinder_bin(
+        points, frame_id, torch.ones_like(image_id, dtype=torch.bool), None, 1, 360, 128
+    )
+    order, offsets, _ = warp_backend.bucket_sort(cell, 360 * 128)
+    grid_args = (cell, image_id, order, offsets, 360, 128, 5, True)
+    g = torch.Generator().manual_seed(3)
+    q, k, v, d_out = (torch.randn(cell.shape[0], 2, 16, generator=g) for _ in range(4))
+
+    def run() -> list[torch.Tensor]:
+        out, lse = warp_backend.windowed_attention_fwd(q, k, v, *grid_args, 0.3)
+        grads = warp_backend.windowed_attention_bwd(d_out, q, k, v, out, lse, *grid_args, 0.3)
+        return [out, lse, *grads]
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        run()  # the first launch of each kernel runs its ranges serially
+        team = run()
+        monkeypatch.setattr(runtime, "_openmp", lambda: None)  # the thread-pool fallback
+        pool = run()
+    finally:
+        torch.set_num_threads(threads)
+    for a, b in zip(team, pool, strict=True):
+        assert torch.equal(a.view(torch.uint8), b.view(torch.uint8))
+    with pytest.raises(RuntimeError, match="wp.kernel"):
+        openmp.run([(None, 1, [], torch.device("cpu"))] * 2)
+
+
 # ----------------------------------------------------------------------------- edge cases
 
 

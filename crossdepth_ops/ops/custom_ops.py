@@ -146,9 +146,13 @@ def _setup_context(ctx, inputs, output) -> None:
     ctx.save_for_backward(q, k, v, out, lse, cell, image_id, order, offsets)
     ctx.params = (n_theta, n_h, window, exclude, scale, backend)
     ctx.mark_non_differentiable(lse)
+    # lse has no gradient: skip autograd's zero fill of grad_lse before every backward.
+    ctx.set_materialize_grads(False)
 
 
 def _backward(ctx, grad_out, grad_lse):
+    if grad_out is None:
+        return (None,) * 13
     q, k, v, out, lse, cell, image_id, order, offsets = ctx.saved_tensors
     n_theta, n_h, window, exclude, scale, backend = ctx.params
     dq, dk, dv = windowed_attention_backward_op(

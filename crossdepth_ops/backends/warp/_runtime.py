@@ -14,8 +14,10 @@ from __future__ import annotations
 
 import concurrent.futures
 import contextlib
+import ctypes
 import functools
 import importlib.util
+import itertools
 import os
 from collections.abc import Iterator, Sequence
 from types import ModuleType
@@ -121,9 +123,10 @@ def launch_parallel(kernel: Any, n: int, args: Sequence[Any], device: torch.devi
 
     Warp runs a CPU launch on the calling thread alone, so on the CPU this splits [0, n) into
     up to ``torch.get_num_threads()`` contiguous ranges (at least MIN_TOKENS_PER_PART tokens
-    each) and launches them concurrently from a thread pool: Warp's launch releases the GIL
-    while the kernel runs. ``kernel`` takes ``first: int`` as its first parameter and handles
-    token ``first + wp.tid()``; each token must be written by its own thread only, so the split
+    each) and launches them concurrently: on torch's own OpenMP threads where torch runs on
+    OpenMP (see ``_OpenMP``), else from a thread pool. Warp's launch releases the GIL while the
+    kernel runs. ``kernel`` takes ``first: int`` as its first parameter and handles token
+    ``first + wp.tid()``; each token must be written by its own thread only, so the split
     changes no result bit. The first launch of a kernel runs its ranges one after the other,
     so that Warp loads the kernel's module once, on this thread. On CUDA: one launch.
     """
@@ -139,6 +142,10 @@ def launch_parallel(kernel: Any, n: int, args: Sequence[Any], device: torch.devi
             launch(kernel, count, [first, *inputs], device)
         _launched.add(id(kernel))
         return
+    openmp = _openmp()
+    if openmp is not None:
+        openmp.run([(kernel, count, [first, *inputs], device) for first, count in parts])
+        return
     global _pool, _pool_size
     if _pool_size < n_parts - 1:
         _pool = concurrent.futures.ThreadPoolExecutor(n_parts - 1, "crossdepth_ops_warp")
@@ -150,6 +157,79 @@ def launch_parallel(kernel: Any, n: int, args: Sequence[Any], device: torch.devi
     launch(kernel, count, [first, *inputs], device)
     for future in futures:
         future.result()
+
+
+class _OpenMP:
+    """Runs launches on torch's OpenMP thread team (one ``GOMP_parallel`` region).
+
+    Why not a thread pool of our own: after every parallel torch op, libgomp's workers spin for
+    milliseconds waiting for the next region (its default wait policy). Launch threads of our
+    own then share the cores with those spinning workers; on the 2-core development CPU that
+    made the paper pipeline about 1.5x slower (docs/warp.md, "CPU performance"). Inside an OpenMP
+    region the spinning workers are the ones that run the launches.
+    """
+
+    def __init__(self, library: ctypes.CDLL) -> None:
+        self._callback_type = ctypes.CFUNCTYPE(None, ctypes.c_void_p)
+        self._parallel = library.GOMP_parallel
+        # GOMP_parallel(fn, data, num_threads, flags): what ``#pragma omp parallel`` compiles to
+        uint = ctypes.c_uint
+        self._parallel.argtypes = [self._callback_type, ctypes.c_void_p, uint, uint]
+        self._parallel.restype = None
+        self._thread_num = library.omp_get_thread_num
+        self._num_threads = library.omp_get_num_threads
+        self._thread_num.restype = self._num_threads.restype = ctypes.c_int
+        self._body = self._callback_type(self._run_share)
+        # region data, keyed by the integer passed through GOMP_parallel's data pointer, so
+        # that regions started by several Python threads at once never mix
+        self._jobs: dict[int, tuple[list[tuple[Any, ...]], list[BaseException]]] = {}
+        self._next_key = itertools.count(1)
+
+    def run(self, launches: list[tuple[Any, ...]]) -> None:
+        """Run ``launch(*arguments)`` for each entry of ``launches``, spread over the team."""
+        key = next(self._next_key)
+        errors: list[BaseException] = []
+        self._jobs[key] = (launches, errors)
+        try:
+            self._parallel(self._body, key, len(launches), 0)
+        finally:
+            del self._jobs[key]
+        if errors:
+            raise errors[0]
+
+    def _run_share(self, key: int) -> None:
+        """One team thread's share: launches thread, thread + team size, ... (the team may be
+        smaller than asked for, e.g. under OMP_THREAD_LIMIT)."""
+        launches, errors = self._jobs[key]
+        for i in range(self._thread_num(), len(launches), self._num_threads()):
+            try:
+                launch(*launches[i])
+            except BaseException as error:  # noqa: BLE001  (re-raised by run on the caller)
+                errors.append(error)
+
+
+@functools.cache
+def _openmp() -> _OpenMP | None:
+    """torch's OpenMP runtime, when torch runs its CPU ops on GNU OpenMP (libgomp) on Linux
+    (found among the process's loaded libraries, /proc/self/maps); None otherwise, or when
+    CROSSDEPTH_OPS_WARP_OPENMP=0 (launch_parallel then falls back to a thread pool)."""
+    if os.environ.get("CROSSDEPTH_OPS_WARP_OPENMP", "1") == "0":
+        return None
+    if "parallel backend: OpenMP" not in torch.__config__.parallel_info():
+        return None
+    try:
+        with open("/proc/self/maps") as maps:
+            paths = {line.split()[-1] for line in maps if "libgomp" in line}
+    except OSError:
+        return None
+    torch_dir = os.path.dirname(torch.__file__)
+    # torch's own copy first, should another library have brought a libgomp of its own
+    for path in sorted(paths, key=lambda path: (not path.startswith(torch_dir), path)):
+        try:
+            return _OpenMP(ctypes.CDLL(path))
+        except (OSError, AttributeError):
+            continue
+    return None
 
 
 _streams: dict[torch.device, Any] = {}
