@@ -28,6 +28,7 @@ import torch.nn.functional as F
 
 import crossdepth_ops as cdo
 from crossdepth_ops import rigs
+from crossdepth_ops.backends.torch_ref.window import window_cells as reference_window_cells
 
 HEADS = 8
 HEAD_DIM = 48
@@ -167,19 +168,9 @@ def _cell_coords(cell: torch.Tensor, n_theta: int, n_h: int) -> tuple[torch.Tens
 
 
 def window_cells(grid: Any) -> torch.Tensor:
-    """(T, K_W * n_d) int64: the window cells of each token in canonical order (rows v'
-    ascending, then d = -r .. min(r, n_theta - r - 1), which visits each cell once); -1 for
-    rows past the grid edge and for every slot of an invalid token."""
-    r, nt, nh = _radius(grid), grid.n_theta, grid.n_h
-    ok = grid.cell >= 0
-    f, v, u = _cell_coords(grid.cell.clamp_min(0), nt, nh)
-    dv = torch.arange(-r, r + 1, device=grid.cell.device)
-    d = torch.arange(-r, min(r, nt - r - 1) + 1, device=grid.cell.device)
-    rows = v[:, None] + dv  # (T, K_W)
-    cols = (u[:, None] + d) % nt  # (T, n_d)
-    cells = (f[:, None, None] * nh + rows[:, :, None]) * nt + cols[:, None, :]
-    inside = ok[:, None, None] & ((rows >= 0) & (rows < nh))[:, :, None]
-    return torch.where(inside, cells, -1).reshape(cells.shape[0], -1)
+    """(T, K_W * n_d) int64: the window cells of each token in canonical order, -1 for rows
+    past the grid edge and for invalid tokens (the torch reference's window_cells)."""
+    return reference_window_cells(grid.cell, grid.n_theta, grid.n_h, grid.window)
 
 
 def candidate_counts(grid: Any) -> torch.Tensor:

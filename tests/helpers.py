@@ -52,6 +52,13 @@ def grid_from_cells(
     )
 
 
+def grid_args(grid: CylinderGrid) -> tuple:
+    """The grid part of a kernel's arguments (docs/backends.md): cell, image_id, order,
+    offsets, n_theta, n_h, window, exclude_same_image."""
+    return (grid.cell, grid.image_id, grid.order, grid.offsets, grid.n_theta, grid.n_h,
+            grid.window, grid.exclude_same_image)
+
+
 def brute_candidates(grid: CylinderGrid) -> list[list[int]]:
     """Candidates of every token in canonical order, by looping over all pairs."""
     cell = grid.cell.tolist()

@@ -8,20 +8,7 @@ import torch
 import crossdepth_ops as cdo
 from crossdepth_ops.ops import custom_ops
 
-from .helpers import random_rig_grid
-
-
-def _grid_args(grid):
-    return (
-        grid.cell,
-        grid.image_id,
-        grid.order,
-        grid.offsets,
-        grid.n_theta,
-        grid.n_h,
-        grid.window,
-        grid.exclude_same_image,
-    )
+from .helpers import grid_args, random_rig_grid
 
 
 def test_opcheck_cylinder_bin(cpu_backend):
@@ -44,14 +31,14 @@ def test_opcheck_bucket_sort(cpu_backend):
 
 def test_opcheck_window_neighbors(cpu_backend):
     grid = random_rig_grid(200, 3, 1, backend=cpu_backend)
-    torch.library.opcheck(custom_ops.window_neighbors_op, (*_grid_args(grid), cpu_backend))
+    torch.library.opcheck(custom_ops.window_neighbors_op, (*grid_args(grid), cpu_backend))
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_opcheck_windowed_attention(cpu_backend, dtype):
     grid = random_rig_grid(150, 3, 2, backend=cpu_backend)
     q, k, v = (torch.randn(150, 2, 4, dtype=dtype, requires_grad=True) for _ in range(3))
-    args = (q, k, v, *_grid_args(grid), 0.5, cpu_backend)
+    args = (q, k, v, *grid_args(grid), 0.5, cpu_backend)
     torch.library.opcheck(custom_ops.windowed_attention_op, args)
     out, lse = custom_ops.windowed_attention_op(*args)
     torch.library.opcheck(
@@ -63,7 +50,7 @@ def test_opcheck_windowed_attention(cpu_backend, dtype):
             v.detach(),
             out.detach(),
             lse,
-            *_grid_args(grid),
+            *grid_args(grid),
             0.5,
             cpu_backend,
         ),

@@ -22,6 +22,7 @@ from crossdepth_ops.backends import torch_ref
 from crossdepth_ops.backends import warp as warp_backend
 from crossdepth_ops.rigs import make_rig
 
+from .helpers import grid_args as grid_arguments
 from .helpers import random_rig_grid
 
 CPU = torch.device("cpu")
@@ -415,16 +416,7 @@ def test_opcheck_public_ops():
     ops = torch.ops.crossdepth_ops
     torch.library.opcheck(ops.cylinder_bin.default, (points, ids, ids >= 0, None, 1, 8, 4, "warp"))
     torch.library.opcheck(ops.bucket_sort.default, (grid.cell, grid.n_cells, "warp"))
-    grid_args = (
-        grid.cell,
-        grid.image_id,
-        grid.order,
-        grid.offsets,
-        grid.n_theta,
-        grid.n_h,
-        grid.window,
-        True,
-    )
+    grid_args = grid_arguments(grid)
     g = torch.Generator().manual_seed(1)
     q, k, v = (
         torch.randn(60, 2, 3, generator=g, dtype=torch.float64, requires_grad=True)
@@ -501,16 +493,7 @@ def test_half_attention_is_a_clear_type_error(dtype):
     q = torch.zeros(60, 1, 4, dtype=dtype)
     with pytest.raises(TypeError, match=r"'warp' backend supports .*float32.*float64"):
         cdo.windowed_attention(q, q, q, grid, backend="warp")
-    grid_args = (
-        grid.cell,
-        grid.image_id,
-        grid.order,
-        grid.offsets,
-        grid.n_theta,
-        grid.n_h,
-        grid.window,
-        True,
-    )
+    grid_args = grid_arguments(grid)
     with pytest.raises(TypeError, match="warp backend supports float32 and float64"):
         warp_backend.windowed_attention_fwd(q, q, q, *grid_args, 0.5)
 

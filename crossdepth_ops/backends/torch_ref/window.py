@@ -142,3 +142,10 @@ def window_totals(
     """(T,) int64 number of valid tokens in each token's window (before image exclusion)."""
     _, count = window_counts(window_cells(cell, n_theta, n_h, window), offsets)
     return count.sum(dim=1)
+
+
+def window_chunks(
+    cell: Tensor, offsets: Tensor, n_theta: int, n_h: int, window: int, budget: int
+) -> Iterator[Tensor]:
+    """plan_chunks over the window populations of all tokens (see plan_chunks)."""
+    return plan_chunks(window_totals(cell, offsets, n_theta, n_h, window), budget)

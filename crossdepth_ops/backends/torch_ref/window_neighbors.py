@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .window import CHUNK_ELEMENTS, candidate_block, plan_chunks, window_totals
+from .window import CHUNK_ELEMENTS, candidate_block, window_chunks
 
 
 def window_neighbors(
@@ -28,10 +28,9 @@ def window_neighbors(
         nbr_index[nbr_offsets[t]:nbr_offsets[t + 1]].
     """
     n_tokens = cell.shape[0]
-    totals = window_totals(cell, offsets, n_theta, n_h, window)
     counts = torch.zeros(n_tokens, dtype=torch.int64, device=cell.device)
     blocks = []
-    for query in plan_chunks(totals, CHUNK_ELEMENTS):
+    for query in window_chunks(cell, offsets, n_theta, n_h, window, CHUNK_ELEMENTS):
         index, mask = candidate_block(
             query, cell, image_id, order, offsets, n_theta, n_h, window, exclude_same_image
         )

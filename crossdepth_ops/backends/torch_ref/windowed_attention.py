@@ -11,16 +11,22 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .window import CHUNK_ELEMENTS, candidate_block, plan_chunks, window_totals
+from . import window as _window
+from .window import candidate_block
 
 
 def _compute_dtype(dtype: torch.dtype) -> torch.dtype:
     return torch.float64 if dtype == torch.float64 else torch.float32
 
 
+# The attention's own budget (a module attribute, so tests can shrink it alone).
+CHUNK_ELEMENTS = _window.CHUNK_ELEMENTS
+
+
 def _chunks(cell: Tensor, offsets: Tensor, n_theta: int, n_h: int, window: int, per_pair: int):
-    totals = window_totals(cell, offsets, n_theta, n_h, window)
-    return plan_chunks(totals, max(1, CHUNK_ELEMENTS // per_pair))
+    """Query chunks whose gathered (Q, M, H, C) blocks hold at most CHUNK_ELEMENTS values."""
+    budget = max(1, CHUNK_ELEMENTS // per_pair)
+    return _window.window_chunks(cell, offsets, n_theta, n_h, window, budget)
 
 
 def windowed_attention_fwd(
