@@ -1,9 +1,12 @@
-"""Quick timings of the cuda backend kernels (CUDA events, medians) at paper, 2x and 4x.
+"""Quick timings of the cuda backend kernels (CUDA events, medians) at paper, 2x, 4x and 1M.
 
     python benchmarks/cuda_timing.py        # writes $OUT/timing_cuda.json (or ./)
 
 Times bin + sort, attention fwd, bwd, fwd+bwd, the whole pipeline eagerly, through the
-public API, and replayed from a CUDA graph, and dense flash SDPA fwd+bwd on the same q, k, v.
+public API, and replayed from a CUDA graph, and dense flash SDPA fwd+bwd on the same q, k, v;
+and the two forward kernels side by side (``fwd_warp_ms``: warp per (query, head);
+``fwd_tiled_ms``: block per (cell, head) on tensor cores), forced with CROSSDEPTH_OPS_CUDA_FWD.
+At 1M only the forward kernels are timed. The JSON is rewritten after every config.
 """
 
 from __future__ import annotations
@@ -40,12 +43,46 @@ def bench(fn: Callable[[], object], iters: int = 200, warm: int = 20) -> float:
     return statistics.median(times)
 
 
+def time_fwd_kernels(q, k, v, geo, iters: int) -> dict:
+    """Median ms of the warp and the tiled forward kernel on the same inputs, and their
+    relative difference."""
+    r = {}
+    outs = {}
+    for algo in ("warp", "tiled"):
+        os.environ["CROSSDEPTH_OPS_CUDA_FWD"] = algo
+        try:
+            outs[algo] = kernels.windowed_attention_fwd(q, k, v, *geo)[0]
+            r[f"fwd_{algo}_ms"] = bench(
+                lambda: kernels.windowed_attention_fwd(q, k, v, *geo), iters
+            )
+        finally:
+            del os.environ["CROSSDEPTH_OPS_CUDA_FWD"]
+    d = (outs["tiled"].float() - outs["warp"].float()).norm() / outs["warp"].float().norm()
+    r["fwd_tiled_vs_warp_rel_diff"] = d.item()
+    return r
+
+
 def time_config(config: str, iters: int, dev: torch.device) -> dict:
     pts, img, fid = (x.to(dev) for x in make_rig(config, seed=0).packed())
     n = pts.shape[0]
     valid = torch.ones(n, dtype=torch.bool, device=dev)
     n_cells = N_THETA * N_H
     grid = cdo.build_grid(pts, img, n_frames=1, backend="cuda")
+    if config == "1M":
+        q, k, v = (torch.randn(n, HEADS, DIM, device=dev, dtype=torch.bfloat16) for _ in range(3))
+        geo = (
+            grid.cell,
+            grid.image_id,
+            grid.order,
+            grid.offsets,
+            N_THETA,
+            N_H,
+            WINDOW,
+            True,
+            DIM**-0.5,
+        )
+        r = {"T": n, "kmax": int(grid.max_occupancy), **time_fwd_kernels(q, k, v, geo, iters)}
+        return r
     nbr_off, nbr_idx = cdo.window_neighbors(grid, backend="cuda")
     cnt = nbr_off.diff().float()
     q, k, v = (torch.randn(n, HEADS, DIM, device=dev, dtype=torch.bfloat16) for _ in range(3))
@@ -82,12 +119,18 @@ def time_config(config: str, iters: int, dev: torch.device) -> dict:
         torch.autograd.grad(o, (qq, kk, vv), go)
 
     r = {
-        "T": n, "pairs": int(nbr_idx.numel()), "cand_mean": cnt.mean().item(),
-        "cand_max": cnt.max().item(), "kmax": int(grid.max_occupancy),
-        "grid_ms": bench(grid_build, iters), "fwd_ms": bench(fwd, iters),
-        "bwd_ms": bench(bwd, iters), "fwdbwd_ms": bench(fwdbwd, iters),
+        "T": n,
+        "pairs": int(nbr_idx.numel()),
+        "cand_mean": cnt.mean().item(),
+        "cand_max": cnt.max().item(),
+        "kmax": int(grid.max_occupancy),
+        "grid_ms": bench(grid_build, iters),
+        "fwd_ms": bench(fwd, iters),
+        "bwd_ms": bench(bwd, iters),
+        "fwdbwd_ms": bench(fwdbwd, iters),
         "pipeline_ms": bench(pipeline, iters),
         "public_pipeline_ms": bench(public_pipeline, max(iters // 4, 5)),
+        **time_fwd_kernels(q, k, v, geo, iters),
     }
     side = torch.cuda.Stream()
     side.wait_stream(torch.cuda.current_stream())
@@ -99,8 +142,9 @@ def time_config(config: str, iters: int, dev: torch.device) -> dict:
         pipeline()
     r["pipeline_graph_ms"] = bench(graph.replay, iters)
     if n <= 100_000:
-        qs, ks, vs = (x.transpose(0, 1).unsqueeze(0).detach().requires_grad_(True)
-                      for x in (q, k, v))
+        qs, ks, vs = (
+            x.transpose(0, 1).unsqueeze(0).detach().requires_grad_(True) for x in (q, k, v)
+        )
         gos = go.transpose(0, 1).unsqueeze(0)
 
         def sdpa():
@@ -117,12 +161,17 @@ def time_config(config: str, iters: int, dev: torch.device) -> dict:
 def main() -> None:
     dev = torch.device("cuda")
     res: dict = {"device": torch.cuda.get_device_name(), "torch": torch.__version__}
-    for config, iters in (("paper", 200), ("2x", 100), ("4x", 20)):
-        res[config] = time_config(config, iters, dev)
-        print(config, json.dumps(res[config]), flush=True)
     out = os.environ.get("OUT", ".")
-    with open(os.path.join(out, "timing_cuda.json"), "w") as f:
-        json.dump(res, f, indent=1)
+    configs = os.environ.get("CUDA_TIMING_CONFIGS", "paper,2x,4x,1M").split(",")
+    iters_of = {"paper": 200, "2x": 100, "4x": 20, "1M": 5}
+    for config in configs:
+        try:
+            res[config] = time_config(config, iters_of.get(config, 10), dev)
+        except Exception as exc:  # keep the other configs' numbers
+            res[config] = {"error": repr(exc)}
+        print(config, json.dumps(res[config]), flush=True)
+        with open(os.path.join(out, "timing_cuda.json"), "w") as f:
+            json.dump(res, f, indent=1)
 
 
 if __name__ == "__main__":

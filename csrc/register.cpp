@@ -22,6 +22,10 @@ TORCH_LIBRARY_FRAGMENT(crossdepth_ops, m) {
       "Tensor image_id, Tensor order, Tensor offsets, int n_theta, int n_h, int window, "
       "bool exclude_same_image, float scale) -> (Tensor, Tensor)");
   m.def(
+      "cuda_windowed_attention_fwd_tiled(Tensor q, Tensor k, Tensor v, Tensor cell, "
+      "Tensor image_id, Tensor order, Tensor offsets, int n_theta, int n_h, int window, "
+      "bool exclude_same_image, float scale) -> (Tensor, Tensor)");
+  m.def(
       "cuda_windowed_attention_bwd(Tensor grad_out, Tensor q, Tensor k, Tensor v, "
       "Tensor out, Tensor lse, Tensor cell, Tensor image_id, Tensor order, Tensor offsets, "
       "int n_theta, int n_h, int window, bool exclude_same_image, float scale) "
@@ -33,6 +37,8 @@ TORCH_LIBRARY_IMPL(crossdepth_ops, CUDA, m) {
   m.impl("cuda_bucket_sort", &crossdepth_ops::bucket_sort_cuda);
   m.impl("cuda_window_neighbors", &crossdepth_ops::window_neighbors_cuda);
   m.impl("cuda_windowed_attention_fwd", &crossdepth_ops::windowed_attention_fwd_cuda);
+  m.impl("cuda_windowed_attention_fwd_tiled",
+         &crossdepth_ops::windowed_attention_fwd_tiled_cuda);
   m.impl("cuda_windowed_attention_bwd", &crossdepth_ops::windowed_attention_bwd_cuda);
 }
 

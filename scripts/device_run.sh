@@ -42,7 +42,7 @@ if has test; then
 fi
 if has sanitize && [ -f scripts/sanitize.py ]; then
     for tool in memcheck racecheck; do
-        timeout "${T_SANITIZE:-120}" compute-sanitizer --tool "$tool" --error-exitcode 9 $PY scripts/sanitize.py \
+        timeout "${T_SANITIZE:-120}" compute-sanitizer --tool "$tool" --error-exitcode 9 $PY scripts/sanitize.py --ops \
             > "$LOG/sanitize_$tool.log" 2>&1
         summary "sanitize $tool rc=$? $(grep -E 'ERROR SUMMARY' "$LOG/sanitize_$tool.log" | tail -1)"
     done

@@ -24,7 +24,7 @@ from crossdepth_ops.grid import CylinderGrid
 from crossdepth_ops.ops import custom_ops
 from crossdepth_ops.rigs import make_rig
 
-from .helpers import rel_err
+from .helpers import grid_args, grid_from_cells, rel_err
 
 DEV = torch.device("cuda")
 _REASON = cuda_backend.availability(DEV)
@@ -495,3 +495,118 @@ def test_bin_and_sort_beyond_2_pow_24_tokens():
     ref = cdo.bucket_sort(ref_cell, n_cells, return_max_occupancy=True, backend="torch")
     for a, b in zip(got, ref, strict=True):
         assert torch.equal(a, b)
+
+
+# ---------------------------------------------------------------------------------------
+# the tiled tensor-core forward (csrc/cuda/windowed_attention_fwd_tiled.cu)
+# ---------------------------------------------------------------------------------------
+def _tiled_or_skip():
+    op = getattr(torch.ops.crossdepth_ops, "cuda_windowed_attention_fwd_tiled", None)
+    if op is None:
+        pytest.skip("the extension was built without the tiled forward")
+    if torch.cuda.get_device_capability(DEV) < (8, 0):
+        pytest.skip("the tiled forward needs compute capability >= 8.0")
+    return op
+
+
+def _dense_mask(grid: CylinderGrid) -> Tensor:
+    """(T, T) bool candidate mask from the reference's neighbour lists (CPU)."""
+    cpu = _grid_to(grid, "cpu")
+    nbr_off, nbr_idx = cdo.window_neighbors(cpu, backend="torch")
+    n = cpu.n_tokens
+    rows = torch.repeat_interleave(torch.arange(n), nbr_off[1:] - nbr_off[:-1])
+    mask = torch.zeros(n, n, dtype=torch.bool)
+    mask[rows, nbr_idx] = True
+    return mask
+
+
+def _dense_fwd(q: Tensor, k: Tensor, v: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
+    """Masked attention in q's dtype (torch's own low-precision arithmetic) -> (out, lse)."""
+    scale = q.shape[-1] ** -0.5
+    s = torch.einsum("thc,shc->hts", q, k) * scale
+    s = s.masked_fill(~mask.to(q.device)[None], -math.inf)
+    lse = torch.logsumexp(s.float(), dim=-1).transpose(0, 1)
+    p = torch.softmax(s, dim=-1).nan_to_num(0.0)
+    return torch.einsum("hts,shc->thc", p, v), lse
+
+
+def _dense_grid(
+    n: int, n_theta: int, n_h: int, window: int, n_images: int, seed: int, invalid: float = 0.05
+) -> CylinderGrid:
+    """A grid of random cells with many tokens per cell (multi-tile queries, multi-chunk keys)."""
+    g = torch.Generator().manual_seed(seed)
+    cell = torch.randint(0, n_theta * n_h, (n,), generator=g)
+    cell[torch.rand(n, generator=g) < invalid] = -1
+    image_id = torch.randint(0, n_images, (n,), generator=g)
+    return grid_from_cells(cell, image_id, n_theta=n_theta, n_h=n_h, window=window, device=DEV)
+
+
+def _check_tiled(
+    op, grid: CylinderGrid, heads: int, dim: int, dtype: torch.dtype, seed: int
+) -> None:
+    q, k, v = _qkv(grid.n_tokens, heads, dim, dtype, seed)
+    scale = dim**-0.5
+    out, lse = op(q, k, v, *grid_args(grid), scale)
+    assert out.dtype == dtype and lse.dtype == torch.float32
+    mask = _dense_mask(grid)
+    ref_out, ref_lse = _dense_fwd(q.double(), k.double(), v.double(), mask)
+    low_out, _ = _dense_fwd(q, k, v, mask)
+    finite = torch.isfinite(ref_lse)
+    assert torch.equal(torch.isfinite(lse), finite), "lse finiteness differs"
+    assert torch.equal(out[~finite.any(1)].float(), torch.zeros_like(out[~finite.any(1)].float()))
+    err, base = rel_err(out, ref_out), rel_err(low_out, ref_out)
+    assert err <= 2e-2 and err <= 2 * base, f"out: {err:.2e} vs torch {dtype} {base:.2e}"
+    assert rel_err(lse[finite], ref_lse[finite]) <= 1e-3
+    again = op(q, k, v, *grid_args(grid), scale)
+    assert torch.equal(again[0], out) and torch.equal(again[1], lse), "not bit-identical"
+
+
+@pytest.mark.parametrize("dtype", LOW)
+def test_tiled_forward_matches_reference_on_rigs(rig_grid, dtype):
+    op = _tiled_or_skip()
+    if rig_grid.n_tokens > 50_000:
+        pytest.skip("the dense (T, T) check is too large at 4x")
+    _check_tiled(op, rig_grid, 8, 48, dtype, 11)
+
+
+@pytest.mark.parametrize(
+    ("n", "n_theta", "n_h", "window", "dim", "heads"),
+    [
+        (3000, 16, 4, 5, 48, 2),
+        (1500, 3, 2, 5, 16, 3),
+        (2000, 9, 1, 3, 64, 1),
+        (700, 1, 1, 1, 128, 2),
+        (1200, 40, 6, 7, 32, 2),
+        (900, 12, 3, 5, 96, 1),
+    ],
+)
+def test_tiled_forward_dense_cells(n, n_theta, n_h, window, dim, heads):
+    op = _tiled_or_skip()
+    grid = _dense_grid(n, n_theta, n_h, window, n_images=3, seed=n + dim)
+    for dtype in LOW:
+        _check_tiled(op, grid, heads, dim, dtype, n)
+    no_excl = dataclasses.replace(grid, exclude_same_image=False)
+    _check_tiled(op, no_excl, heads, dim, torch.bfloat16, n + 1)
+
+
+def test_tiled_forward_is_what_auto_picks_for_large_windows(monkeypatch):
+    """Forced through the public op (CROSSDEPTH_OPS_CUDA_FWD=tiled), fwd + bwd match the warp
+    kernel's within the low-precision tolerance."""
+    _tiled_or_skip()
+    grid = _dense_grid(2500, 24, 4, 5, n_images=4, seed=5)
+    q, k, v = _qkv(grid.n_tokens, 4, 48, torch.bfloat16, 9)
+    go = torch.randn_like(q)
+    monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_FWD", "warp")
+    warp = _fwd_bwd(q, k, v, grid, go, "cuda")
+    monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_FWD", "tiled")
+    tiled = _fwd_bwd(q, k, v, grid, go, "cuda")
+    ref = _reference_fwd_bwd(q, k, v, grid, go)
+    for name, t, w, r in zip(
+        ("out", "dq", "dk", "dv"),
+        (tiled[0], *tiled[2:]),
+        (warp[0], *warp[2:]),
+        (ref[0], *ref[2:]),
+        strict=True,
+    ):
+        et, ew = rel_err(t, r), rel_err(w, r)
+        assert et <= 2e-2 and et <= 2 * ew + 1e-3, f"{name}: tiled {et:.2e} vs warp {ew:.2e}"

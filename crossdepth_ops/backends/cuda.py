@@ -25,6 +25,7 @@ __all__ = [
     "window_neighbors",
     "windowed_attention_bwd",
     "windowed_attention_fwd",
+    "windowed_attention_fwd_tiled",
 ]
 
 
@@ -122,6 +123,40 @@ def windowed_attention_fwd(
         out (T, H, C) q.dtype and lse (T, H) float32 (float64 for float64 inputs).
     """
     return torch.ops.crossdepth_ops.cuda_windowed_attention_fwd(
+        q, k, v, cell, image_id, order, offsets, n_theta, n_h, window, exclude_same_image,
+        float(scale),
+    )
+
+
+def windowed_attention_fwd_tiled(
+    q: Tensor,
+    k: Tensor,
+    v: Tensor,
+    cell: Tensor,
+    image_id: Tensor,
+    order: Tensor,
+    offsets: Tensor,
+    n_theta: int,
+    n_h: int,
+    window: int,
+    exclude_same_image: bool,
+    scale: float,
+) -> tuple[Tensor, Tensor]:
+    """The tensor-core forward for large windows (csrc/cuda/windowed_attention_fwd_tiled.cu).
+
+    ``windowed_attention_fwd`` calls it by itself when the windows are large (expected keys
+    per window ``T * window**2 / n_cells >= 128``; ``CROSSDEPTH_OPS_CUDA_FWD=warp|tiled``
+    forces a kernel). Exposed for tests and benchmarks.
+
+    Args:
+        q, k, v: (T, H, C) float16/bfloat16, C in {16, 32, 48, 64, 96, 128}; window <= 31;
+            a GPU of compute capability >= 8.0.
+        cell, image_id, order: (T,) int64; offsets: (n_cells + 1,) int64.
+
+    Returns:
+        out (T, H, C) q.dtype and lse (T, H) float32.
+    """
+    return torch.ops.crossdepth_ops.cuda_windowed_attention_fwd_tiled(
         q, k, v, cell, image_id, order, offsets, n_theta, n_h, window, exclude_same_image,
         float(scale),
     )

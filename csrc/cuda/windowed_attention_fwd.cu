@@ -22,6 +22,8 @@
 #include <ATen/Dispatch.h>
 #include <c10/cuda/CUDAGuard.h>
 
+#include <cstdlib>
+#include <cstring>
 #include <limits>
 
 #include "cuda/attention.cuh"
@@ -116,6 +118,21 @@ void launch_fwd(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
 
 }  // namespace
 
+// The tiled tensor-core kernel pays off once a window holds many keys: a 16-query tile and
+// 64-key chunks are mostly padding for the small windows of the paper and 2x configs.
+// Expected keys per window = T * window^2 / n_cells (all cells, empty ones included).
+constexpr int64_t kTiledMinWindowKeys = 128;
+
+// CROSSDEPTH_OPS_CUDA_FWD=warp|tiled forces a kernel (benchmarks, tests); unset or "auto"
+// chooses by kTiledMinWindowKeys. "tiled" where it is not supported uses the warp kernel.
+bool use_tiled_fwd(const at::Tensor& q, int64_t window, int64_t n_cells) {
+  if (!tiled_fwd_supported(q, window)) return false;
+  const char* env = std::getenv("CROSSDEPTH_OPS_CUDA_FWD");
+  if (env != nullptr && std::strcmp(env, "warp") == 0) return false;
+  if (env != nullptr && std::strcmp(env, "tiled") == 0) return true;
+  return q.size(0) * window * window >= kTiledMinWindowKeys * n_cells;
+}
+
 }  // namespace cuda
 
 std::tuple<at::Tensor, at::Tensor> windowed_attention_fwd_cuda(
@@ -125,6 +142,10 @@ std::tuple<at::Tensor, at::Tensor> windowed_attention_fwd_cuda(
   using namespace cuda;
   const WindowGeom g = make_geom(n_theta, n_h, window, offsets);
   check_attention_inputs(q, k, v, cell, image_id, order);
+  if (use_tiled_fwd(q, window, g.n_cells)) {
+    return windowed_attention_fwd_tiled_cuda(q, k, v, cell, image_id, order, offsets, n_theta,
+                                             n_h, window, exclude_same_image, scale);
+  }
   const c10::cuda::CUDAGuard guard(q.device());
   const at::Tensor qc = q.contiguous(), kc = k.contiguous(), vc = v.contiguous();
   const at::Tensor cells = cell.contiguous(), img = image_id.contiguous();
