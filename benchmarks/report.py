@@ -62,6 +62,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--max-row-s", type=float, default=None,
                    help="fewer timed calls where they would take longer than this in all "
                         "(default: 30 CUDA, 20 CPU)")
+    p.add_argument("--budget-s", type=float, default=None,
+                   help="start no new row after this many seconds (the rest are written as "
+                        "skipped), so a time-limited run still writes its results")
     p.add_argument("--methods", default=None,
                    help="comma-separated subset of method names (default: all)")
     p.add_argument("--quick", action="store_true",
@@ -107,6 +110,7 @@ def resolve_settings(args: argparse.Namespace) -> dict[str, Any]:
         "max_call_s": args.max_call_s or (60.0 if on_cuda else 10.0),
         "max_row_s": args.max_row_s or (30.0 if on_cuda else 20.0),
         "methods": [m.strip() for m in args.methods.split(",")] if args.methods else None,
+        "budget_s": args.budget_s,
     }
 
 
@@ -127,6 +131,7 @@ class Runner:
         self.neighbor_checks: dict[str, str] = {}
         # (method, pass) -> (cost, seconds) of the last run, to extrapolate to bigger configs
         self.measured: dict[tuple[str, str], tuple[float, float]] = {}
+        self.started = time.monotonic()
         methods = cm.methods_for(self.device)
         # the pure-torch reference first: it is the oracle the others are checked against
         methods.sort(key=lambda m: not (isinstance(m, cm.Ours) and m.backend == "torch"))
@@ -205,6 +210,9 @@ class Runner:
             for pass_ in passes:
                 bar.set_postfix_str(f"{inp.config}: {method.name} {pass_}")
                 row = self._base_row(inp.config, inp, method, pass_)
+                budget = self.s.get("budget_s")
+                if skipped is None and budget and time.monotonic() - self.started > budget:
+                    skipped = f"--budget-s {budget:g} spent before this row"
                 if skipped is not None:
                     row |= _status("skipped", skipped)
                     if too_big:
