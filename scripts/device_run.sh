@@ -34,10 +34,10 @@ if has build; then
     fi
 fi
 if has test; then
-    timeout "${T_TEST:-400}" $PY -m pytest -q -p no:cacheprovider ${TESTS:-tests/test_cuda_backend.py} --timeout=120 \
+    timeout "${T_TEST:-400}" $PY -m pytest -v --tb=short -p no:cacheprovider ${TESTS:-tests/test_cuda_backend.py} --timeout=120 \
         --junitxml="$LOG/tests.xml" > "$LOG/tests.log" 2>&1
     summary "tests rc=$? $(tail -1 "$LOG/tests.log")"
-    grep -E "^(FAILED|ERROR)" "$LOG/tests.log" | head -20
+    grep -E "(FAILED|ERROR)" "$LOG/tests.log" | grep -v "^FAILED\|^ERROR" | head -30
     pack
 fi
 if has sanitize && [ -f scripts/sanitize.py ]; then
