@@ -118,45 +118,67 @@ _pool_size = 0
 _launched: set[int] = set()  # ids of the kernels that launch_parallel has launched before
 
 
-def launch_parallel(kernel: Any, n: int, args: Sequence[Any], device: torch.device) -> None:
-    """Launch a token-range kernel over tokens [0, n), split over torch's CPU threads.
+def launch_parallel(
+    kernel: Any, n: int, args: Sequence[Any], device: torch.device, chunk: int
+) -> None:
+    """Launch a token kernel over tokens [0, n), split over torch's CPU threads.
 
-    Warp runs a CPU launch on the calling thread alone, so on the CPU this splits [0, n) into
-    up to ``torch.get_num_threads()`` contiguous ranges (at least MIN_TOKENS_PER_PART tokens
-    each) and launches them concurrently: on torch's own OpenMP threads where torch runs on
-    OpenMP (see ``_OpenMP``), else from a thread pool. Warp's launch releases the GIL while the
-    kernel runs. ``kernel`` takes ``first: int`` as its first parameter and handles token
-    ``first + wp.tid()``; each token must be written by its own thread only, so the split
-    changes no result bit. The first launch of a kernel runs its ranges one after the other,
-    so that Warp loads the kernel's module once, on this thread. On CUDA: one launch.
+    Warp runs a CPU launch on the calling thread alone, so on the CPU this splits the tokens
+    into up to ``torch.get_num_threads()`` parts (at least MIN_TOKENS_PER_PART tokens each) and
+    launches them concurrently: on torch's own OpenMP threads where torch runs on OpenMP (see
+    ``_OpenMP``), else from a thread pool. Warp's launch releases the GIL while the kernel
+    runs. The parts take turns over chunks of ``chunk`` tokens (chunk c goes to part
+    c mod n_parts), so that work concentrated in some stretch of the tokens is still shared
+    evenly. ``kernel`` takes ``part: int, n_parts: int`` as its first parameters; its task i
+    handles token ((i // chunk) * n_parts + part) * chunk + i % chunk and returns at once for
+    a token >= n. Each token must be written by its own task only, so the split changes no
+    result bit. The first launch of a kernel runs its parts one after the other, so that Warp
+    loads the kernel's module once, on this thread. On CUDA: one launch, one part.
     """
-    inputs = [wrap(a) if isinstance(a, torch.Tensor) else a for a in args]
+    launch_parallel_steps([(kernel, args)], n, device, chunk)
+
+
+def launch_parallel_steps(
+    steps: Sequence[tuple[Any, Sequence[Any]]], n: int, device: torch.device, chunk: int
+) -> None:
+    """``launch_parallel(kernel, n, args, device, chunk)`` for each (kernel, args) of ``steps``,
+    in order: a step starts once every part of the step before has finished. On torch's OpenMP
+    team all steps run in one parallel region, with a team barrier between them (one fork and
+    join for all, instead of one per step)."""
     n_parts = max(1, min(torch.get_num_threads(), n // MIN_TOKENS_PER_PART))
+    wrapped = [
+        (kernel, [wrap(a) if isinstance(a, torch.Tensor) else a for a in args])
+        for kernel, args in steps
+    ]
     if device.type == "cuda" or n_parts == 1:
-        launch(kernel, n, [0, *inputs], device)
+        for kernel, inputs in wrapped:
+            launch(kernel, n, [0, 1, *inputs], device)
         return
-    bounds = [n * i // n_parts for i in range(n_parts + 1)]
-    parts = [(bounds[i], bounds[i + 1] - bounds[i]) for i in range(n_parts)]
-    if id(kernel) not in _launched:
-        for first, count in parts:
-            launch(kernel, count, [first, *inputs], device)
-        _launched.add(id(kernel))
+    n_chunks = -(-n // chunk)
+    dims = [(n_chunks - part + n_parts - 1) // n_parts * chunk for part in range(n_parts)]
+    phases = [
+        [(kernel, dims[part], [part, n_parts, *inputs], device) for part in range(n_parts)]
+        for kernel, inputs in wrapped
+    ]
+    if any(id(kernel) not in _launched for kernel, _ in wrapped):
+        for phase in phases:
+            for part in phase:
+                launch(*part)
+        _launched.update(id(kernel) for kernel, _ in wrapped)
         return
     openmp = _openmp()
     if openmp is not None:
-        openmp.run([(kernel, count, [first, *inputs], device) for first, count in parts])
+        openmp.run(*phases)
         return
     global _pool, _pool_size
     if _pool_size < n_parts - 1:
         _pool = concurrent.futures.ThreadPoolExecutor(n_parts - 1, "crossdepth_ops_warp")
         _pool_size = n_parts - 1
-    futures = [
-        _pool.submit(launch, kernel, count, [first, *inputs], device) for first, count in parts[1:]
-    ]
-    first, count = parts[0]
-    launch(kernel, count, [first, *inputs], device)
-    for future in futures:
-        future.result()
+    for phase in phases:
+        futures = [_pool.submit(launch, *part) for part in phase[1:]]
+        launch(*phase[0])
+        for future in futures:
+            future.result()
 
 
 class _OpenMP:
@@ -179,33 +201,43 @@ class _OpenMP:
         self._thread_num = library.omp_get_thread_num
         self._num_threads = library.omp_get_num_threads
         self._thread_num.restype = self._num_threads.restype = ctypes.c_int
+        self._barrier = library.GOMP_barrier
+        self._barrier.argtypes = []
+        self._barrier.restype = None
         self._body = self._callback_type(self._run_share)
         # region data, keyed by the integer passed through GOMP_parallel's data pointer, so
         # that regions started by several Python threads at once never mix
-        self._jobs: dict[int, tuple[list[tuple[Any, ...]], list[BaseException]]] = {}
+        self._jobs: dict[int, tuple[tuple[list[tuple[Any, ...]], ...], list[BaseException]]] = {}
         self._next_key = itertools.count(1)
 
-    def run(self, launches: list[tuple[Any, ...]]) -> None:
-        """Run ``launch(*arguments)`` for each entry of ``launches``, spread over the team."""
+    def run(self, *phases: list[tuple[Any, ...]]) -> None:
+        """Run ``launch(*arguments)`` for each entry of each phase, spread over the team, the
+        phases one after the other (a team barrier between them)."""
         key = next(self._next_key)
         errors: list[BaseException] = []
-        self._jobs[key] = (launches, errors)
+        self._jobs[key] = (phases, errors)
         try:
-            self._parallel(self._body, key, len(launches), 0)
+            self._parallel(self._body, key, max(len(phase) for phase in phases), 0)
         finally:
             del self._jobs[key]
         if errors:
             raise errors[0]
 
     def _run_share(self, key: int) -> None:
-        """One team thread's share: launches thread, thread + team size, ... (the team may be
-        smaller than asked for, e.g. under OMP_THREAD_LIMIT)."""
-        launches, errors = self._jobs[key]
-        for i in range(self._thread_num(), len(launches), self._num_threads()):
-            try:
-                launch(*launches[i])
-            except BaseException as error:  # noqa: BLE001  (re-raised by run on the caller)
-                errors.append(error)
+        """One team thread's share of each phase: launches thread, thread + team size, ... (the
+        team may be smaller than asked for, e.g. under OMP_THREAD_LIMIT). Every thread reaches
+        every barrier, also after a failed launch, so an error never deadlocks the team."""
+        phases, errors = self._jobs[key]
+        for index, launches in enumerate(phases):
+            if index > 0:
+                self._barrier()  # a ctypes call: releases the GIL while it waits
+            if errors:
+                continue
+            for i in range(self._thread_num(), len(launches), self._num_threads()):
+                try:
+                    launch(*launches[i])
+                except BaseException as error:  # noqa: BLE001  (re-raised by run on the caller)
+                    errors.append(error)
 
 
 @functools.cache

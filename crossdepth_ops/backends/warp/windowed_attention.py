@@ -9,10 +9,12 @@ so any C works without a compile-time maximum. Arithmetic is in the input dtype 
 float64), which is SPEC's accumulation dtype for both.
 
 On the CPU, C in SPECIALISED_HEAD_DIMS takes kernels compiled for that C (``_row_kernels``:
-rows as fixed-size Warp matrices, SIMD row arithmetic), launched over token ranges on torch's
-CPU threads (``_runtime.launch_parallel``); other C run the generic kernels below.
+rows as fixed-size Warp matrices, SIMD row arithmetic), launched over interleaved chunks of
+PART_CHUNK tokens on torch's CPU threads (``_runtime.launch_parallel``); other C run the
+generic kernels below.
 
-Backward (KERNELS.md): D_t = <dO_t, O_t> first, then one kernel per (token x, head group) walks x's
+Backward (KERNELS.md): D_t = <dO_t, O_t> first (on the CPU in the same parallel region as the
+next kernel, a team barrier between them), then one kernel per (token x, head group) walks x's
 window once and, for every candidate y, adds the query-side term of x (y as key) to dQ_x and
 the key-side terms of x (y as query, P_yx = exp(scale <q_y, k_x> - lse_y)) to dK_x and dV_x.
 S is symmetric, so this covers every pair, each output row has one writer, there are no
@@ -32,6 +34,77 @@ from . import _runtime
 from .window_neighbors import window_funcs
 
 SUPPORTED_DTYPES = (torch.float32, torch.float64)
+
+
+# e^x for the specialised CPU kernels, inlined where wp.exp is a libm call (expf/exp), across
+# which the compiler must spill every vector register holding a row. Cody-Waite range
+# reduction x = n ln2 + r, |r| <= ln2 / 2 (ln2's high part has few enough bits for n * high to
+# be exact), a Taylor polynomial of e^r (degree 7 in float32: truncation 5e-9; degree 13 in
+# float64: 5e-18), times 2^n built from exponent bits in two factors (denormal results too).
+# Measured max relative error over [-120, 100]: 1.0e-7 in float32 (libm: 6e-8), 2.2e-16 in
+# float64 (as libm); NaN -> NaN, +-inf -> inf / 0. CUDA builds keep the device's expf / exp.
+_EXP_SNIPPET = {
+    "float32": """
+#if defined(__CUDA_ARCH__)
+    return expf(x);
+#else
+    if (!(x == x)) return x;
+    if (x > 88.8f) return INFINITY;
+    if (x < -104.0f) return 0.0f;
+    const float n = __builtin_floorf(x * 1.44269504088896341f + 0.5f);
+    const float r = (x - n * 0.693145751953125f) - n * 1.42860682030941723212e-6f;
+    float p = 1.98412698412698413e-4f;
+    p = p * r + 1.38888888888888889e-3f;
+    p = p * r + 8.33333333333333333e-3f;
+    p = p * r + 4.16666666666666667e-2f;
+    p = p * r + 1.66666666666666667e-1f;
+    p = p * r + 0.5f;
+    p = p * r + 1.0f;
+    p = p * r + 1.0f;
+    const int ni = (int)n;
+    const int n1 = ni >> 1;
+    const unsigned int b1 = (unsigned int)(n1 + 127) << 23;
+    const unsigned int b2 = (unsigned int)(ni - n1 + 127) << 23;
+    float f1, f2;
+    __builtin_memcpy(&f1, &b1, 4);
+    __builtin_memcpy(&f2, &b2, 4);
+    return p * f1 * f2;
+#endif
+""",
+    "float64": """
+#if defined(__CUDA_ARCH__)
+    return exp(x);
+#else
+    if (!(x == x)) return x;
+    if (x > 709.8) return INFINITY;
+    if (x < -745.2) return 0.0;
+    const double n = __builtin_floor(x * 1.44269504088896338700e+00 + 0.5);
+    const double r = (x - n * 6.93147180369123816490e-01) - n * 1.90821492927058770002e-10;
+    double p = 1.0 / 6227020800.0;
+    p = p * r + 1.0 / 479001600.0;
+    p = p * r + 1.0 / 39916800.0;
+    p = p * r + 1.0 / 3628800.0;
+    p = p * r + 1.0 / 362880.0;
+    p = p * r + 1.0 / 40320.0;
+    p = p * r + 1.0 / 5040.0;
+    p = p * r + 1.0 / 720.0;
+    p = p * r + 1.0 / 120.0;
+    p = p * r + 1.0 / 24.0;
+    p = p * r + 1.0 / 6.0;
+    p = p * r + 0.5;
+    p = p * r + 1.0;
+    p = p * r + 1.0;
+    const long long ni = (long long)n;
+    const long long n1 = ni >> 1;
+    const unsigned long long b1 = (unsigned long long)(n1 + 1023) << 52;
+    const unsigned long long b2 = (unsigned long long)(ni - n1 + 1023) << 52;
+    double f1, f2;
+    __builtin_memcpy(&f1, &b1, 8);
+    __builtin_memcpy(&f2, &b2, 8);
+    return p * f1 * f2;
+#endif
+""",
+}
 
 
 @functools.cache
@@ -250,10 +323,27 @@ SPECIALISED_HEAD_DIMS = (16, 32, 48, 64, 96, 128)
 """Head dims C with CPU kernels specialised at compile time; every other C (and CUDA) runs the
 generic kernels. Each C is compiled on its first use (about a second per C on 2 cores)."""
 
+PART_CHUNK = 32
+"""Tokens per chunk of the interleaved split of the specialised kernels over CPU threads."""
+
 PRELOADED_HEAD_DIMS = (48,)
 """Specialised C compiled into this op's main Warp module, so that ``warm_cache()`` covers them;
 the other specialised C each get a module of their own (adding them to the main module would
 change its hash and recompile it)."""
+
+
+@functools.cache
+def _fast_exp() -> Any:
+    """The Warp function ``fast_exp(x)`` (float32 and float64 overloads, see _EXP_SNIPPET)."""
+    wp = _runtime.warp()
+
+    @wp.func_native(_EXP_SNIPPET["float32"])
+    def fast_exp(x: wp.float32) -> wp.float32: ...
+
+    @wp.func_native(_EXP_SNIPPET["float64"])
+    def fast_exp(x: wp.float64) -> wp.float64: ...  # noqa: F811  (Warp overload)
+
+    return fast_exp
 
 
 @functools.cache
@@ -264,19 +354,26 @@ def _row_kernels(head_dim: int) -> SimpleNamespace:
     operation is a fixed-length loop over eight-wide lane vectors: LLVM turns those into SIMD
     instructions, and a dot product keeps ROW_LANES independent partial sums (the generic
     kernels' runtime-length, strided element loops run scalar). Same algorithm and one-writer
-    backward as the generic kernels, plus one skip: the backward recognises a token without
-    candidates by lse = -inf (the forward's value exactly for an empty candidate set) and
-    writes its zero gradients without walking its window (66% of the paper rig's tokens).
+    backward as the generic kernels, plus:
+
+    - the backward recognises a token without candidates by lse = -inf (the forward's value
+      exactly for an empty candidate set) and writes its zero gradients without walking its
+      window (66% of the paper rig's tokens);
+    - the window geometry's divisions are done once per token (``window_span``), not per row;
+    - the backward's exponentials are ``fast_exp`` (inlined, see _EXP_SNIPPET), so the rows it
+      holds in vector registers are not spilled around two libm calls per pair and head (the
+      backward kernel about 10% faster; in the forward the same change measured slower, so
+      it keeps wp.exp);
+    - each kernel takes (part, n_parts) first and handles token part_token(part, n_parts,
+      tid) (``_runtime.launch_parallel``), so that the candidate-rich stretches of tokens
+      (image overlaps) are shared evenly between the threads.
     """
     wp = _runtime.warp()
     funcs = window_funcs()
-    window_rows, row_segment, is_candidate = (
-        funcs.window_rows,
-        funcs.row_segment,
-        funcs.is_candidate,
-    )
+    is_candidate = funcs.is_candidate
     module = __name__ if head_dim in PRELOADED_HEAD_DIMS else f"{__name__}_c{head_dim}"
     n_chunks = head_dim // ROW_LANES
+    fast_exp = _fast_exp()
 
     @wp.func(module=module)
     def row_dot(a: Any, b: Any):
@@ -287,9 +384,57 @@ def _row_kernels(head_dim: int) -> SimpleNamespace:
             acc = acc + prod[i]
         return ((acc[0] + acc[4]) + (acc[2] + acc[6])) + ((acc[1] + acc[5]) + (acc[3] + acc[7]))
 
+    @wp.func(module=module)
+    def window_span(c: wp.int64, n_theta: int, n_h: int, r: int):
+        """Cell c's window as (cell index of row 0 of its frame, first row v', last row v',
+        first column of segment 0, end column of segment 0, end column of segment 1): the
+        geometry of window_neighbors.row_segment with its divisions done once per token, not
+        per row. Segment 1 (what wraps past n_theta) starts at column 0 and is empty when its
+        end column is 0."""
+        plane = wp.int64(n_h) * wp.int64(n_theta)
+        f = c // plane
+        in_plane = c - f * plane
+        v = int(in_plane // wp.int64(n_theta))
+        start = int(in_plane) - v * n_theta - r
+        if start < 0:
+            start = (start % n_theta + n_theta) % n_theta
+        stop = start + wp.min(2 * r + 1, n_theta)
+        return (
+            f * plane,
+            wp.max(v - r, 0),
+            wp.min(v + r, n_h - 1),
+            start,
+            wp.min(stop, n_theta),
+            wp.max(stop - n_theta, 0),
+        )
+
+    @wp.func(module=module)
+    def segment_bounds(
+        offsets: wp.array(dtype=wp.int64),
+        frame_base: wp.int64,
+        row: int,
+        n_theta: int,
+        segment: int,
+        start: int,
+        end0: int,
+        end1: int,
+    ):
+        """Sorted positions [begin, end) of segment 0 or 1 of a window row (see window_span)."""
+        row_base = frame_base + wp.int64(row) * wp.int64(n_theta)
+        if segment == 0:
+            return int(offsets[row_base + wp.int64(start)]), int(offsets[row_base + wp.int64(end0)])
+        return int(offsets[row_base]), int(offsets[row_base + wp.int64(end1)])
+
+    @wp.func(module=module)
+    def part_token(part: int, n_parts: int, i: int):
+        """Token of task i of part ``part``: the parts take turns over chunks of PART_CHUNK
+        tokens (chunk c goes to part c mod n_parts), which spreads the work evenly."""
+        return ((i // PART_CHUNK) * n_parts + part) * PART_CHUNK + i % PART_CHUNK
+
     @wp.kernel(enable_backward=False, module=module)
     def attention_fwd(
-        first: int,
+        part: int,
+        n_parts: int,
         q: wp.array2d(dtype=Any),
         k: wp.array2d(dtype=Any),
         v: wp.array2d(dtype=Any),
@@ -311,7 +456,9 @@ def _row_kernels(head_dim: int) -> SimpleNamespace:
         While walking, lse[t, h] holds the running maximum and total[t, h] the sum of
         exp(s - running maximum); out[t, h] accumulates the weighted values.
         """
-        t = first + wp.tid()
+        t = part_token(part, n_parts, wp.tid())
+        if t >= q.shape[0]:
+            return
         n_heads = q.shape[1]
         zero = type(scale)(0.0)
         for h in range(n_heads):
@@ -321,11 +468,13 @@ def _row_kernels(head_dim: int) -> SimpleNamespace:
         cell_t = cell[t]
         if cell_t < wp.int64(0):
             return
-        frame_base, row_first, row_last, u = window_rows(cell_t, n_theta, n_h, r)
+        frame_base, row_first, row_last, start, end0, end1 = window_span(cell_t, n_theta, n_h, r)
         for row in range(row_first, row_last + 1):
             for segment in range(2):
-                begin, end = row_segment(frame_base, row, u, r, n_theta, segment)
-                for p in range(int(offsets[begin]), int(offsets[end])):
+                begin, end = segment_bounds(
+                    offsets, frame_base, row, n_theta, segment, start, end0, end1
+                )
+                for p in range(begin, end):
                     j = int(order[p])
                     if is_candidate(t, j, image_id, exclude_same_image):
                         for h in range(n_heads):
@@ -348,14 +497,17 @@ def _row_kernels(head_dim: int) -> SimpleNamespace:
 
     @wp.kernel(enable_backward=False, module=module)
     def attention_delta(
-        first: int,
+        part: int,
+        n_parts: int,
         grad_out: wp.array2d(dtype=Any),
         out: wp.array2d(dtype=Any),
         lse: wp.array2d(dtype=Any),
         delta: wp.array2d(dtype=Any),
     ):
         """delta[t, h] = <dO[t, h], O[t, h]>; 0 without candidates (lse = -inf: never read)."""
-        t = first + wp.tid()
+        t = part_token(part, n_parts, wp.tid())
+        if t >= out.shape[0]:
+            return
         for h in range(out.shape[1]):
             if lse[t, h] == type(lse[t, h])(-wp.inf):
                 delta[t, h] = type(lse[t, h])(0.0)
@@ -364,7 +516,8 @@ def _row_kernels(head_dim: int) -> SimpleNamespace:
 
     @wp.kernel(enable_backward=False, module=module)
     def attention_bwd(
-        first: int,
+        part: int,
+        n_parts: int,
         grad_out: wp.array2d(dtype=Any),
         q: wp.array2d(dtype=Any),
         k: wp.array2d(dtype=Any),
@@ -389,7 +542,9 @@ def _row_kernels(head_dim: int) -> SimpleNamespace:
         lse[x, 0] = -inf means S(x) is empty, so x is nobody's candidate either (the relation
         is symmetric) and all its gradients are zero.
         """
-        x = first + wp.tid()
+        x = part_token(part, n_parts, wp.tid())
+        if x >= q.shape[0]:
+            return
         n_heads = q.shape[1]
         for h in range(n_heads):
             dq[x, h] = dq.dtype()
@@ -398,23 +553,25 @@ def _row_kernels(head_dim: int) -> SimpleNamespace:
         cell_x = cell[x]
         if cell_x < wp.int64(0) or lse[x, 0] == type(scale)(-wp.inf):
             return
-        frame_base, row_first, row_last, u = window_rows(cell_x, n_theta, n_h, r)
+        frame_base, row_first, row_last, start, end0, end1 = window_span(cell_x, n_theta, n_h, r)
         for row in range(row_first, row_last + 1):
             for segment in range(2):
-                begin, end = row_segment(frame_base, row, u, r, n_theta, segment)
-                for p in range(int(offsets[begin]), int(offsets[end])):
+                begin, end = segment_bounds(
+                    offsets, frame_base, row, n_theta, segment, start, end0, end1
+                )
+                for p in range(begin, end):
                     y = int(order[p])
                     if is_candidate(x, y, image_id, exclude_same_image):
                         for h in range(n_heads):
                             # x as the query, y as its key
                             k_y = k[y, h]
-                            p_xy = wp.exp(scale * row_dot(q[x, h], k_y) - lse[x, h])
+                            p_xy = fast_exp(scale * row_dot(q[x, h], k_y) - lse[x, h])
                             ds_xy = scale * p_xy * (row_dot(grad_out[x, h], v[y, h]) - delta[x, h])
-                            dq[x, h] = dq[x, h] + ds_xy * k_y
                             # y as the query, x as its key
                             grad_out_y = grad_out[y, h]
-                            p_yx = wp.exp(scale * row_dot(q[y, h], k[x, h]) - lse[y, h])
+                            p_yx = fast_exp(scale * row_dot(q[y, h], k[x, h]) - lse[y, h])
                             ds_yx = scale * p_yx * (row_dot(grad_out_y, v[x, h]) - delta[y, h])
+                            dq[x, h] = dq[x, h] + ds_xy * k_y
                             dk[x, h] = dk[x, h] + ds_yx * q[y, h]
                             dv[x, h] = dv[x, h] + p_yx * grad_out_y
 
@@ -531,6 +688,7 @@ def windowed_attention_fwd(
             [q_rows, k_rows, v_rows, cell, image_id, order, offsets, n_theta, n_h, r]
             + [exclude_same_image, scale, out_rows, lse, total],
             device,
+            PART_CHUNK,
         )
         return out, lse
     heads_per_thread = _heads_per_thread(device, n_heads)
@@ -667,16 +825,20 @@ def _rows_bwd(
         _as_rows(t, row_type) for t in (grad_out, q, k, v, out)
     )
     delta = torch.empty((n_tokens, n_heads), dtype=q.dtype, device=device)
-    _runtime.launch_parallel(
-        rows.attention_delta[q.dtype], n_tokens, [grad_out_rows, out_rows, lse, delta], device
-    )
     dq, dk, dv = (torch.empty_like(q) for _ in range(3))
-    _runtime.launch_parallel(
-        rows.attention_bwd[q.dtype],
+    # D first, then the gradients, in one parallel region (a barrier between the two)
+    _runtime.launch_parallel_steps(
+        [
+            (rows.attention_delta[q.dtype], [grad_out_rows, out_rows, lse, delta]),
+            (
+                rows.attention_bwd[q.dtype],
+                [grad_out_rows, q_rows, k_rows, v_rows, lse, delta, cell, image_id, order]
+                + [offsets, n_theta, n_h, (window - 1) // 2, exclude_same_image, scale]
+                + [_as_rows(t, row_type) for t in (dq, dk, dv)],
+            ),
+        ],
         n_tokens,
-        [grad_out_rows, q_rows, k_rows, v_rows, lse, delta, cell, image_id, order, offsets]
-        + [n_theta, n_h, (window - 1) // 2, exclude_same_image, scale]
-        + [_as_rows(t, row_type) for t in (dq, dk, dv)],
         device,
+        PART_CHUNK,
     )
     return dq, dk, dv
