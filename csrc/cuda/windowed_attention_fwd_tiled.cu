@@ -57,31 +57,26 @@ __device__ __forceinline__ uint32_t pack_bits(uint16_t lo, uint16_t hi) {
   return static_cast<uint32_t>(lo) | (static_cast<uint32_t>(hi) << 16);
 }
 
-// d += a * b on tensor cores: A 16x16 (row), B 16x8 (col), D 16x8 float32.
+// d += a * b on tensor cores: A 16x16 (row), B 16x8 (col), D 16x8 float32; TYPE is the PTX
+// type of A and B (bf16 or f16).
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
+#define CROSSDEPTH_MMA_16816(TYPE)                                                            \
+  asm volatile("mma.sync.aligned.m16n8k16.row.col.f32." TYPE "." TYPE                         \
+               ".f32 {%0,%1,%2,%3}, {%4,%5,%6,%7}, {%8,%9}, {%0,%1,%2,%3};\n"                 \
+               : "+f"(d[0]), "+f"(d[1]), "+f"(d[2]), "+f"(d[3])                                \
+               : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "r"(b[0]), "r"(b[1]))
+#else
+#define CROSSDEPTH_MMA_16816(TYPE) __trap()
+#endif
 __device__ __forceinline__ void mma_16816(float (&d)[4], const uint32_t (&a)[4],
                                           const uint32_t (&b)[2], c10::BFloat16*) {
-#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
-  asm volatile(
-      "mma.sync.aligned.m16n8k16.row.col.f32.bf16.bf16.f32 {%0,%1,%2,%3}, {%4,%5,%6,%7}, "
-      "{%8,%9}, {%0,%1,%2,%3};\n"
-      : "+f"(d[0]), "+f"(d[1]), "+f"(d[2]), "+f"(d[3])
-      : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "r"(b[0]), "r"(b[1]));
-#else
-  __trap();
-#endif
+  CROSSDEPTH_MMA_16816("bf16");
 }
 __device__ __forceinline__ void mma_16816(float (&d)[4], const uint32_t (&a)[4],
                                           const uint32_t (&b)[2], c10::Half*) {
-#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
-  asm volatile(
-      "mma.sync.aligned.m16n8k16.row.col.f32.f16.f16.f32 {%0,%1,%2,%3}, {%4,%5,%6,%7}, "
-      "{%8,%9}, {%0,%1,%2,%3};\n"
-      : "+f"(d[0]), "+f"(d[1]), "+f"(d[2]), "+f"(d[3])
-      : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "r"(b[0]), "r"(b[1]));
-#else
-  __trap();
-#endif
+  CROSSDEPTH_MMA_16816("f16");
 }
+#undef CROSSDEPTH_MMA_16816
 
 // Fragment layout of mma.m16n8k16 (PTX ISA, "Matrix Fragments for mma.m16n8k16"), with
 // gid = lane / 4 and tig = lane % 4:
@@ -341,6 +336,11 @@ void dispatch_tile_dim(int64_t C, Fn&& fn) {
   }
 }
 
+template <typename T>
+struct TypeTag {
+  using type = T;
+};
+
 // A 16-byte aligned contiguous copy (the kernel reads K/V rows as 16-byte vectors).
 at::Tensor aligned_contiguous(const at::Tensor& t) {
   at::Tensor c = t.contiguous();
@@ -385,15 +385,18 @@ std::tuple<at::Tensor, at::Tensor> windowed_attention_fwd_tiled_cuda(
   at::Tensor out = at::empty({T, H, C}, q.options().memory_format(at::MemoryFormat::Contiguous));
   at::Tensor lse = at::empty({T, H}, q.options().dtype(at::kFloat));
   if (T * H == 0) return {out, lse};
-  AT_DISPATCH_SWITCH(q.scalar_type(), "windowed_attention_fwd_tiled_cuda",
-    AT_DISPATCH_CASE(at::kHalf, [&] { dispatch_tile_dim<scalar_t>(C, [&](auto cc) {
+  const auto launch = [&](auto tag) {
+    using scalar_t = typename decltype(tag)::type;
+    dispatch_tile_dim<scalar_t>(C, [&](auto cc) {
       launch_fwd_tiled<scalar_t, decltype(cc)::value>(qc, kc, vc, img, ord, offs, g,
                                                       exclude_same_image, scale, out, lse);
-    }); })
-    AT_DISPATCH_CASE(at::kBFloat16, [&] { dispatch_tile_dim<scalar_t>(C, [&](auto cc) {
-      launch_fwd_tiled<scalar_t, decltype(cc)::value>(qc, kc, vc, img, ord, offs, g,
-                                                      exclude_same_image, scale, out, lse);
-    }); }));
+    });
+  };
+  if (q.scalar_type() == at::kHalf) {
+    launch(TypeTag<c10::Half>{});
+  } else {
+    launch(TypeTag<c10::BFloat16>{});
+  }
   return {out, lse};
 }
 
