@@ -97,8 +97,8 @@ def resolve_settings(args: argparse.Namespace) -> dict[str, Any]:
             cm.parse_config(c)
         except ValueError as exc:
             raise SystemExit(f"--configs: {exc}") from None
-    repeats = args.repeats or ((5 if on_cuda else 1) if args.quick else (10 if on_cuda else 2))
-    warmup = args.warmup or (3 if on_cuda else 1)
+    repeats = args.repeats or ((5 if on_cuda else 1) if args.quick else (10 if on_cuda else 5))
+    warmup = args.warmup or (3 if on_cuda else (1 if args.quick else 2))
     if repeats < 1 or warmup < 1:
         raise SystemExit(f"--repeats and --warmup must be >= 1, got {repeats} and {warmup}")
     return {

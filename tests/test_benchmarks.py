@@ -57,3 +57,16 @@ def test_report_runs_on_cpu_and_exact_methods_agree(tmp_path):
     assert list(tmp_path.glob("*_time.png")) and list(tmp_path.glob("*.md"))
     diffs = [r["max_rel_diff"] for r in rows if isinstance(r.get("max_rel_diff"), float)]
     assert diffs and max(diffs) < 1e-5
+
+
+def test_report_budget_skips_the_remaining_rows_and_still_writes(tmp_path):
+    code = report.main([
+        "--device", "cpu", "--configs", "paper", "--repeats", "1", "--warmup", "1",
+        "--methods", "ours[torch],sdpa_masked", "--budget-s", "1e-9", "--out", str(tmp_path),
+        "--no-progress",
+    ])
+    assert code in (0, None)
+    (path,) = tmp_path.glob("report_cpu_*.json")
+    rows = json.loads(path.read_text())["rows"]
+    assert rows and all(r["status"] == "skipped" for r in rows)
+    assert all("--budget-s" in r["reason"] for r in rows)
