@@ -127,6 +127,7 @@ constexpr int64_t kTiledMinWindowKeys = 128;
 // chooses by kTiledMinWindowKeys. "tiled" where it is not supported uses the warp kernel.
 bool use_tiled_fwd(const at::Tensor& q, int64_t window, int64_t n_cells) {
   if (!tiled_fwd_supported(q, window)) return false;
+  if (n_cells >= (int64_t{1} << 31) - 1 || q.size(1) > 65535) return false;  // launch grid
   const char* env = std::getenv("CROSSDEPTH_OPS_CUDA_FWD");
   if (env != nullptr && std::strcmp(env, "warp") == 0) return false;
   if (env != nullptr && std::strcmp(env, "tiled") == 0) return true;
