@@ -30,6 +30,11 @@ TORCH_LIBRARY_FRAGMENT(crossdepth_ops, m) {
       "Tensor out, Tensor lse, Tensor cell, Tensor image_id, Tensor order, Tensor offsets, "
       "int n_theta, int n_h, int window, bool exclude_same_image, float scale) "
       "-> (Tensor, Tensor, Tensor)");
+  m.def(
+      "cuda_windowed_attention_bwd_tiled(Tensor grad_out, Tensor q, Tensor k, Tensor v, "
+      "Tensor out, Tensor lse, Tensor cell, Tensor image_id, Tensor order, Tensor offsets, "
+      "int n_theta, int n_h, int window, bool exclude_same_image, float scale) "
+      "-> (Tensor, Tensor, Tensor)");
 }
 
 TORCH_LIBRARY_IMPL(crossdepth_ops, CUDA, m) {
@@ -40,6 +45,8 @@ TORCH_LIBRARY_IMPL(crossdepth_ops, CUDA, m) {
   m.impl("cuda_windowed_attention_fwd_tiled",
          &crossdepth_ops::windowed_attention_fwd_tiled_cuda);
   m.impl("cuda_windowed_attention_bwd", &crossdepth_ops::windowed_attention_bwd_cuda);
+  m.impl("cuda_windowed_attention_bwd_tiled",
+         &crossdepth_ops::windowed_attention_bwd_tiled_cuda);
 }
 
 // An empty Python module: importing it runs the static registrations above.

@@ -32,14 +32,14 @@ cd "$repo"
 "$venv/bin/python" setup.py build_ext --build-temp build/cuda-check-temp \
   --build-lib build/cuda-check-lib
 so=$(ls build/cuda-check-lib/crossdepth_ops/_C*.so)
-# Link check: load the library and find the six operators.
+# Link check: load the library and find the seven operators.
 "$venv/bin/python" - "$so" <<'PY'
 import sys
 import torch
 torch.ops.load_library(sys.argv[1])
 for name in ("cylinder_bin", "bucket_sort", "window_neighbors", "windowed_attention_fwd",
              "windowed_attention_fwd_tiled",
-             "windowed_attention_bwd"):
+             "windowed_attention_bwd", "windowed_attention_bwd_tiled"):
     print(getattr(torch.ops.crossdepth_ops, "cuda_" + name).default._schema)
 PY
 echo "build_cuda_check: OK ($so, $(( $(date +%s) - start )) s, arch ${TORCH_CUDA_ARCH_LIST})"

@@ -610,3 +610,84 @@ def test_tiled_forward_is_what_auto_picks_for_large_windows(monkeypatch):
     ):
         et, ew = rel_err(t, r), rel_err(w, r)
         assert et <= 2e-2 and et <= 2 * ew + 1e-3, f"{name}: tiled {et:.2e} vs warp {ew:.2e}"
+
+
+# ---------------------------------------------------------------------------------------
+# the tiled tensor-core backward (experimental, csrc/cuda/windowed_attention_bwd_tiled.cu)
+# ---------------------------------------------------------------------------------------
+def _tiled_bwd_or_skip():
+    op = getattr(torch.ops.crossdepth_ops, "cuda_windowed_attention_bwd_tiled", None)
+    if op is None:
+        pytest.skip("the extension was built without the tiled backward")
+    if torch.cuda.get_device_capability(DEV) < (8, 0):
+        pytest.skip("the tiled backward needs compute capability >= 8.0")
+    return op
+
+
+def _dense_lowp_grads(q, k, v, mask, go):
+    """dq, dk, dv of masked attention in q's dtype (torch's own low-precision autograd)."""
+    q, k, v = (x.detach().requires_grad_(True) for x in (q, k, v))
+    out, _ = _dense_fwd(q, k, v, mask)
+    return torch.autograd.grad(out, (q, k, v), go)
+
+
+def _check_tiled_bwd(
+    op, grid: CylinderGrid, heads: int, dim: int, dtype, seed: int, lowp_baseline
+) -> None:
+    q, k, v = _qkv(grid.n_tokens, heads, dim, dtype, seed)
+    go = torch.randn_like(q)
+    scale = dim**-0.5
+    out, lse = cuda_backend.windowed_attention_fwd(q, k, v, *grid_args(grid), scale)
+    got = op(go, q, k, v, out, lse, *grid_args(grid), scale)
+    ref = _reference_fwd_bwd(q, k, v, grid, go)[2:]
+    base = lowp_baseline(q, k, v, go)
+    for name, g_, r, b in zip(("dq", "dk", "dv"), got, ref, base, strict=True):
+        assert g_.dtype == dtype
+        err, berr = rel_err(g_, r), rel_err(b, r)
+        assert err <= 2e-2 and err <= 2 * berr, f"{name}: {err:.2e} vs torch {dtype} {berr:.2e}"
+    again = op(go, q, k, v, out, lse, *grid_args(grid), scale)
+    assert all(torch.equal(a, b) for a, b in zip(again, got, strict=True)), "not bit-identical"
+
+
+@pytest.mark.parametrize(
+    ("n", "n_theta", "n_h", "window", "dim", "heads"),
+    [
+        (2500, 16, 4, 5, 48, 2),
+        (1200, 3, 2, 5, 16, 3),
+        (1500, 9, 1, 3, 64, 1),
+        (600, 1, 1, 1, 32, 2),
+    ],
+)
+def test_tiled_backward_dense_cells(n, n_theta, n_h, window, dim, heads):
+    op = _tiled_bwd_or_skip()
+    grid = _dense_grid(n, n_theta, n_h, window, n_images=3, seed=n + 7 * dim)
+    mask = _dense_mask(grid)
+    for dtype in LOW:
+        _check_tiled_bwd(
+            op, grid, heads, dim, dtype, n, lambda q, k, v, go: _dense_lowp_grads(q, k, v, mask, go)
+        )
+
+
+@pytest.mark.parametrize("dtype", LOW)
+def test_tiled_backward_matches_reference_on_rigs(rig_grid, dtype):
+    op = _tiled_bwd_or_skip()
+    if rig_grid.n_tokens > 50_000:
+        pytest.skip("the padded eager baseline is too large at 4x")
+    _check_tiled_bwd(
+        op, rig_grid, 8, 48, dtype, 13, lambda q, k, v, go: _eager_lowp(q, k, v, rig_grid, go)[1:]
+    )
+
+
+def test_tiled_backward_opt_in_through_the_public_op(monkeypatch):
+    _tiled_bwd_or_skip()
+    grid = _dense_grid(2000, 20, 4, 5, n_images=4, seed=21)
+    q, k, v = _qkv(grid.n_tokens, 4, 32, torch.bfloat16, 23)
+    go = torch.randn_like(q)
+    warp = _fwd_bwd(q, k, v, grid, go, "cuda")
+    monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_BWD", "tiled")
+    tiled = _fwd_bwd(q, k, v, grid, go, "cuda")
+    ref = _reference_fwd_bwd(q, k, v, grid, go)
+    assert torch.equal(tiled[0], warp[0])  # the forward is untouched
+    for name, t, w, r in zip(("dq", "dk", "dv"), tiled[2:], warp[2:], ref[2:], strict=True):
+        et, ew = rel_err(t, r), rel_err(w, r)
+        assert et <= 2e-2 and et <= 2 * ew + 1e-3, f"{name}: tiled {et:.2e} vs warp {ew:.2e}"

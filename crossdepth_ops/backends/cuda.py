@@ -26,6 +26,7 @@ __all__ = [
     "windowed_attention_bwd",
     "windowed_attention_fwd",
     "windowed_attention_fwd_tiled",
+    "windowed_attention_bwd_tiled",
 ]
 
 
@@ -188,6 +189,40 @@ def windowed_attention_bwd(
         dq, dk, dv (T, H, C) q.dtype.
     """
     return torch.ops.crossdepth_ops.cuda_windowed_attention_bwd(
+        grad_out, q, k, v, out, lse, cell, image_id, order, offsets, n_theta, n_h, window,
+        exclude_same_image, float(scale),
+    )
+
+
+def windowed_attention_bwd_tiled(
+    grad_out: Tensor,
+    q: Tensor,
+    k: Tensor,
+    v: Tensor,
+    out: Tensor,
+    lse: Tensor,
+    cell: Tensor,
+    image_id: Tensor,
+    order: Tensor,
+    offsets: Tensor,
+    n_theta: int,
+    n_h: int,
+    window: int,
+    exclude_same_image: bool,
+    scale: float,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """The tensor-core backward (csrc/cuda/windowed_attention_bwd_tiled.cu), EXPERIMENTAL:
+    compiled, not yet run on a GPU; ``windowed_attention_bwd`` uses it only when
+    ``CROSSDEPTH_OPS_CUDA_BWD=tiled``.
+
+    Args:
+        grad_out, q, k, v, out: (T, H, C) float16/bfloat16, C in {16, 32, 48, 64}.
+        lse: (T, H) float32 from the forward; the grid tensors as for the forward.
+
+    Returns:
+        dq, dk, dv (T, H, C) q.dtype.
+    """
+    return torch.ops.crossdepth_ops.cuda_windowed_attention_bwd_tiled(
         grad_out, q, k, v, out, lse, cell, image_id, order, offsets, n_theta, n_h, window,
         exclude_same_image, float(scale),
     )

@@ -53,5 +53,9 @@ inline void check_attention_inputs(const at::Tensor& q, const at::Tensor& k,
               cell.sizes(), ", ", image_id.sizes(), ", ", order.sizes());
 }
 
+// D[t, h] = <grad_out[t, h], out[t, h]> ((T, H) float32, float64 for float64), one launch on
+// the current stream (windowed_attention_bwd.cu). Both inputs contiguous (T, H, C).
+at::Tensor attention_delta(const at::Tensor& grad_out, const at::Tensor& out);
+
 }  // namespace cuda
 }  // namespace crossdepth_ops

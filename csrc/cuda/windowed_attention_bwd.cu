@@ -23,6 +23,9 @@
 #include <ATen/Dispatch.h>
 #include <c10/cuda/CUDAGuard.h>
 
+#include <cstdlib>
+#include <cstring>
+
 #include "cuda/attention.cuh"
 #include "cuda/common.cuh"
 #include "ops.h"
@@ -145,11 +148,7 @@ void launch_bwd(const at::Tensor& grad_out, const at::Tensor& q, const at::Tenso
   const int64_t T = q.size(0), H = q.size(1), C = q.size(2);
   const auto stream = at::cuda::getCurrentCUDAStream();
   const int64_t blocks = blocks_for(T * H, kWarpsPerBlock);
-  at::Tensor delta = at::empty({T, H}, lse.options());
-  attention_delta_kernel<scalar_t, E><<<blocks, kWarpsPerBlock * kWarpSize, 0, stream>>>(
-      grad_out.data_ptr<scalar_t>(), out.data_ptr<scalar_t>(), T * H, C,
-      delta.data_ptr<acc_t>());
-  C10_CUDA_KERNEL_LAUNCH_CHECK();
+  const at::Tensor delta = attention_delta(grad_out, out);
   attention_bwd_kernel<scalar_t, E><<<blocks, kWarpsPerBlock * kWarpSize, 0, stream>>>(
       grad_out.data_ptr<scalar_t>(), q.data_ptr<scalar_t>(), k.data_ptr<scalar_t>(),
       v.data_ptr<scalar_t>(), lse.data_ptr<acc_t>(), delta.data_ptr<acc_t>(),
@@ -160,6 +159,27 @@ void launch_bwd(const at::Tensor& grad_out, const at::Tensor& q, const at::Tenso
 }
 
 }  // namespace
+
+at::Tensor attention_delta(const at::Tensor& grad_out, const at::Tensor& out) {
+  const int64_t T = out.size(0), H = out.size(1), C = out.size(2);
+  const auto acc_dtype = out.scalar_type() == at::kDouble ? at::kDouble : at::kFloat;
+  at::Tensor delta = at::empty({T, H}, out.options().dtype(acc_dtype));
+  if (T * H == 0) return delta;
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, out.scalar_type(),
+                                  "attention_delta", [&] {
+    using acc_t = typename AccType<scalar_t>::type;
+    dispatch_head_dim(C, [&](auto e) {
+      attention_delta_kernel<scalar_t, decltype(e)::value>
+          <<<blocks_for(T * H, kWarpsPerBlock), kWarpsPerBlock * kWarpSize, 0,
+             at::cuda::getCurrentCUDAStream()>>>(grad_out.data_ptr<scalar_t>(),
+                                                 out.data_ptr<scalar_t>(), T * H, C,
+                                                 delta.data_ptr<acc_t>());
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    });
+  });
+  return delta;
+}
+
 }  // namespace cuda
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> windowed_attention_bwd_cuda(
@@ -170,6 +190,15 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> windowed_attention_bwd_cuda(
   using namespace cuda;
   const WindowGeom g = make_geom(n_theta, n_h, window, offsets);
   check_attention_inputs(q, k, v, cell, image_id, order);
+  // The tiled tensor-core backward is experimental (not yet run on a GPU): opt-in only.
+  const char* env = std::getenv("CROSSDEPTH_OPS_CUDA_BWD");
+  if (env != nullptr && std::strcmp(env, "tiled") == 0 && tiled_bwd_supported(q, window) &&
+      lse.scalar_type() == at::kFloat && g.n_cells < (int64_t{1} << 31) - 1 &&
+      q.size(1) <= 65535) {
+    return windowed_attention_bwd_tiled_cuda(grad_out, q, k, v, out, lse, cell, image_id, order,
+                                             offsets, n_theta, n_h, window, exclude_same_image,
+                                             scale);
+  }
   TORCH_CHECK(grad_out.sizes() == q.sizes() && out.sizes() == q.sizes(),
               "grad_out and out must have the shape of q ", q.sizes(), ", got ",
               grad_out.sizes(), " and ", out.sizes());

@@ -30,60 +30,16 @@
 
 #include "cuda/attention.cuh"
 #include "cuda/common.cuh"
+#include "cuda/tile.cuh"
 #include "ops.h"
 
 namespace crossdepth_ops {
 namespace cuda {
 namespace {
 
-constexpr int kTileWarps = 4;
-constexpr int kTileThreads = kTileWarps * kWarpSize;
-constexpr int kRowsPerWarp = 16;
-constexpr int kKeyChunk = 64;
-constexpr int kMaxRanges = 64;  // 2 per window row: window <= 31
+using namespace tile;
 
-// Two floats packed into one 32-bit register of the input's 16-bit type (lo in the low half).
-__device__ __forceinline__ uint32_t pack2(float lo, float hi, c10::BFloat16*) {
-  const __nv_bfloat162 p = __floats2bfloat162_rn(lo, hi);
-  return *reinterpret_cast<const uint32_t*>(&p);
-}
-__device__ __forceinline__ uint32_t pack2(float lo, float hi, c10::Half*) {
-  const __half2 p = __floats2half2_rn(lo, hi);
-  return *reinterpret_cast<const uint32_t*>(&p);
-}
-
-// Two 16-bit values (raw bits) packed into one register, lo in the low half.
-__device__ __forceinline__ uint32_t pack_bits(uint16_t lo, uint16_t hi) {
-  return static_cast<uint32_t>(lo) | (static_cast<uint32_t>(hi) << 16);
-}
-
-// d += a * b on tensor cores: A 16x16 (row), B 16x8 (col), D 16x8 float32; TYPE is the PTX
-// type of A and B (bf16 or f16).
-#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
-#define CROSSDEPTH_MMA_16816(TYPE)                                                            \
-  asm volatile("mma.sync.aligned.m16n8k16.row.col.f32." TYPE "." TYPE                         \
-               ".f32 {%0,%1,%2,%3}, {%4,%5,%6,%7}, {%8,%9}, {%0,%1,%2,%3};\n"                 \
-               : "+f"(d[0]), "+f"(d[1]), "+f"(d[2]), "+f"(d[3])                                \
-               : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "r"(b[0]), "r"(b[1]))
-#else
-#define CROSSDEPTH_MMA_16816(TYPE) __trap()
-#endif
-__device__ __forceinline__ void mma_16816(float (&d)[4], const uint32_t (&a)[4],
-                                          const uint32_t (&b)[2], c10::BFloat16*) {
-  CROSSDEPTH_MMA_16816("bf16");
-}
-__device__ __forceinline__ void mma_16816(float (&d)[4], const uint32_t (&a)[4],
-                                          const uint32_t (&b)[2], c10::Half*) {
-  CROSSDEPTH_MMA_16816("f16");
-}
-#undef CROSSDEPTH_MMA_16816
-
-// Fragment layout of mma.m16n8k16 (PTX ISA, "Matrix Fragments for mma.m16n8k16"), with
-// gid = lane / 4 and tig = lane % 4:
-//   A (16 x 16): a[0] = (gid, 2tig..2tig+1), a[1] = (gid+8, 2tig..), a[2] = (gid, 8+2tig..),
-//                a[3] = (gid+8, 8+2tig..);
-//   B (16 x 8):  b[0] = (2tig..2tig+1, gid), b[1] = (8+2tig..8+2tig+1, gid);
-//   D (16 x 8):  d[0..1] = (gid, 2tig..2tig+1), d[2..3] = (gid+8, 2tig..2tig+1).
+// Fragment layouts: see cuda/tile.cuh.
 template <typename scalar_t, int C>
 __global__ void __launch_bounds__(kTileThreads)
     attention_fwd_tiled_kernel(const scalar_t* __restrict__ q, const scalar_t* __restrict__ k,
@@ -132,18 +88,7 @@ __global__ void __launch_bounds__(kTileThreads)
   const int64_t qe = offsets[c + 1];
   if (qb == qe) return;  // block-uniform: nothing to do for an empty cell
 
-  if (tid == 0) {
-    int n = 0;
-    sStart[0] = 0;
-    for_each_window_range(c, g, offsets, [&](int64_t begin, int64_t end) {
-      if (end > begin) {
-        sBegin[n] = begin;
-        sStart[n + 1] = sStart[n] + (end - begin);
-        ++n;
-      }
-    });
-    sRanges = n;
-  }
+  if (tid == 0) window_ranges(c, g, offsets, sBegin, sStart, &sRanges);
   __syncthreads();
   const int n_ranges = sRanges;
   const int64_t n_keys = sStart[n_ranges];
@@ -186,11 +131,7 @@ __global__ void __launch_bounds__(kTileThreads)
       if (tid < kKeyChunk) {
         const int64_t idx = k0 + tid;
         int64_t s = -1;
-        if (idx < n_keys) {
-          int j = 0;
-          while (idx >= sStart[j + 1]) ++j;
-          s = order[sBegin[j] + (idx - sStart[j])];
-        }
+        if (idx < n_keys) s = order[window_position(idx, sBegin, sStart)];
         sTok[tid] = s;
         sImg[tid] = s >= 0 ? image_id[s] : kNoImage;
       }
@@ -336,18 +277,6 @@ void dispatch_tile_dim(int64_t C, Fn&& fn) {
   }
 }
 
-template <typename T>
-struct TypeTag {
-  using type = T;
-};
-
-// A 16-byte aligned contiguous copy (the kernel reads K/V rows as 16-byte vectors).
-at::Tensor aligned_contiguous(const at::Tensor& t) {
-  at::Tensor c = t.contiguous();
-  if (reinterpret_cast<uintptr_t>(c.data_ptr()) % 16 != 0) c = c.clone();
-  return c;
-}
-
 }  // namespace
 
 bool tiled_fwd_supported(const at::Tensor& q, int64_t window) {
@@ -377,8 +306,8 @@ std::tuple<at::Tensor, at::Tensor> windowed_attention_fwd_tiled_cuda(
   TORCH_CHECK(g.n_cells < (int64_t{1} << 31) - 1 && q.size(1) <= 65535,
               "windowed_attention_fwd_tiled: too many cells or heads for the launch grid");
   const c10::cuda::CUDAGuard guard(q.device());
-  const at::Tensor qc = aligned_contiguous(q), kc = aligned_contiguous(k),
-                   vc = aligned_contiguous(v);
+  const at::Tensor qc = tile::aligned_contiguous(q), kc = tile::aligned_contiguous(k),
+                   vc = tile::aligned_contiguous(v);
   const at::Tensor img = image_id.contiguous(), ord = order.contiguous(),
                    offs = offsets.contiguous();
   const int64_t T = q.size(0), H = q.size(1), C = q.size(2);
@@ -393,9 +322,9 @@ std::tuple<at::Tensor, at::Tensor> windowed_attention_fwd_tiled_cuda(
     });
   };
   if (q.scalar_type() == at::kHalf) {
-    launch(TypeTag<c10::Half>{});
+    launch(tile::TypeTag<c10::Half>{});
   } else {
-    launch(TypeTag<c10::BFloat16>{});
+    launch(tile::TypeTag<c10::BFloat16>{});
   }
   return {out, lse};
 }
