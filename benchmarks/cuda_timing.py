@@ -5,8 +5,9 @@
 Times bin + sort, attention fwd, bwd, fwd+bwd, the whole pipeline eagerly, through the
 public API, and replayed from a CUDA graph, and dense flash SDPA fwd+bwd on the same q, k, v;
 and the two forward kernels side by side (``fwd_warp_ms``: warp per (query, head);
-``fwd_tiled_ms``: block per (cell, head) on tensor cores), forced with CROSSDEPTH_OPS_CUDA_FWD.
-At 1M only the forward kernels are timed. The JSON is rewritten after every config.
+``fwd_tiled_ms``: block per (cell, head) on tensor cores), forced with CROSSDEPTH_OPS_CUDA_FWD,
+and the two backward kernels likewise (``bwd_warp_ms``, ``bwd_tiled_ms``; CROSSDEPTH_OPS_CUDA_BWD).
+At 1M only the attention kernels are timed. The JSON is rewritten after every config.
 """
 
 from __future__ import annotations
@@ -62,6 +63,28 @@ def time_fwd_kernels(q, k, v, geo, iters: int) -> dict:
     return r
 
 
+def time_bwd_kernels(q, k, v, geo, iters: int) -> dict:
+    """Median ms of the warp and the (experimental, opt-in) tiled backward on the same inputs,
+    and the largest relative difference of dq, dk, dv between them."""
+    out, lse = kernels.windowed_attention_fwd(q, k, v, *geo)
+    go = torch.randn_like(q)
+    r, grads = {}, {}
+    for algo in ("warp", "tiled"):
+        os.environ["CROSSDEPTH_OPS_CUDA_BWD"] = algo
+        try:
+            grads[algo] = kernels.windowed_attention_bwd(go, q, k, v, out, lse, *geo)
+            r[f"bwd_{algo}_ms"] = bench(
+                lambda: kernels.windowed_attention_bwd(go, q, k, v, out, lse, *geo), iters
+            )
+        finally:
+            del os.environ["CROSSDEPTH_OPS_CUDA_BWD"]
+    r["bwd_tiled_vs_warp_rel_diff"] = max(
+        ((t.float() - w.float()).norm() / w.float().norm()).item()
+        for t, w in zip(grads["tiled"], grads["warp"], strict=True)
+    )
+    return r
+
+
 def time_config(config: str, iters: int, dev: torch.device) -> dict:
     pts, img, fid = (x.to(dev) for x in make_rig(config, seed=0).packed())
     n = pts.shape[0]
@@ -82,6 +105,7 @@ def time_config(config: str, iters: int, dev: torch.device) -> dict:
             DIM**-0.5,
         )
         r = {"T": n, "kmax": int(grid.max_occupancy), **time_fwd_kernels(q, k, v, geo, iters)}
+        r |= time_bwd_kernels(q, k, v, geo, iters)
         return r
     nbr_off, nbr_idx = cdo.window_neighbors(grid, backend="cuda")
     cnt = nbr_off.diff().float()
@@ -131,6 +155,7 @@ def time_config(config: str, iters: int, dev: torch.device) -> dict:
         "pipeline_ms": bench(pipeline, iters),
         "public_pipeline_ms": bench(public_pipeline, max(iters // 4, 5)),
         **time_fwd_kernels(q, k, v, geo, iters),
+        **time_bwd_kernels(q, k, v, geo, iters),
     }
     side = torch.cuda.Stream()
     side.wait_stream(torch.cuda.current_stream())

@@ -6,7 +6,7 @@
 The workload is a small rig (a few hundred tokens over two frames, some invalid, a cell
 shared by many tokens) through cylinder_bin -> bucket_sort -> window_neighbors ->
 attention forward -> backward, for float32 and bfloat16, with and without a fixed h_range,
-and the tiled tensor-core forward in bfloat16.
+and the tiled tensor-core forward and backward in bfloat16.
 Exits non-zero when a tool reports an error.
 """
 
@@ -51,7 +51,8 @@ def run_ops() -> None:
         # the tiled tensor-core forward (bf16, C = 48; the crowded cell spans several tiles)
         q, k_, v = (torch.randn(n, 2, 48, generator=g).to(dev, torch.bfloat16) for _ in range(3))
         geo = (cell, image_id, order, offsets, n_theta, n_h, window, True, 0.2)
-        k.windowed_attention_fwd_tiled(q, k_, v, *geo)
+        out, lse = k.windowed_attention_fwd_tiled(q, k_, v, *geo)
+        k.windowed_attention_bwd_tiled(torch.randn_like(out), q, k_, v, out, lse, *geo)
     torch.cuda.synchronize()
     print("crossdepth_ops sanitize workload: done")
 
