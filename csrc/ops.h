@@ -50,12 +50,6 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> windowed_attention_bwd_tiled_cuda
     const at::Tensor& image_id, const at::Tensor& order, const at::Tensor& offsets,
     int64_t n_theta, int64_t n_h, int64_t window, bool exclude_same_image, double scale);
 
-namespace cuda {
-// Whether the tiled forward / backward handles q (dtype, head dim, device) and this window.
-bool tiled_fwd_supported(const at::Tensor& q, int64_t window);
-bool tiled_bwd_supported(const at::Tensor& q, int64_t window);
-}  // namespace cuda
-
 std::tuple<at::Tensor, at::Tensor, at::Tensor> windowed_attention_bwd_cuda(
     const at::Tensor& grad_out, const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
     const at::Tensor& out, const at::Tensor& lse, const at::Tensor& cell,

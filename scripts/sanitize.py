@@ -51,8 +51,9 @@ def run_ops() -> None:
         # the tiled tensor-core forward (bf16, C = 48; the crowded cell spans several tiles)
         q, k_, v = (torch.randn(n, 2, 48, generator=g).to(dev, torch.bfloat16) for _ in range(3))
         geo = (cell, image_id, order, offsets, n_theta, n_h, window, True, 0.2)
-        out, lse = k.windowed_attention_fwd_tiled(q, k_, v, *geo)
-        k.windowed_attention_bwd_tiled(torch.randn_like(out), q, k_, v, out, lse, *geo)
+        ops = torch.ops.crossdepth_ops
+        out, lse = ops.cuda_windowed_attention_fwd_tiled(q, k_, v, *geo)
+        ops.cuda_windowed_attention_bwd_tiled(torch.randn_like(out), q, k_, v, out, lse, *geo)
     torch.cuda.synchronize()
     print("crossdepth_ops sanitize workload: done")
 

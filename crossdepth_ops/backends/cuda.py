@@ -25,8 +25,6 @@ __all__ = [
     "window_neighbors",
     "windowed_attention_bwd",
     "windowed_attention_fwd",
-    "windowed_attention_fwd_tiled",
-    "windowed_attention_bwd_tiled",
 ]
 
 
@@ -116,6 +114,10 @@ def windowed_attention_fwd(
 ) -> tuple[Tensor, Tensor]:
     """Fused windowed attention forward (csrc/cuda/windowed_attention_fwd.cu).
 
+    Large windows (``T * window**2 >= 128 * n_cells``) with bf16/fp16 inputs run the tiled
+    tensor-core kernel (windowed_attention_fwd_tiled.cu); ``CROSSDEPTH_OPS_CUDA_FWD=warp|tiled``
+    forces one. The tiled backward is opt-in: ``CROSSDEPTH_OPS_CUDA_BWD=tiled``.
+
     Args:
         q, k, v: (T, H, C) float64/float32/float16/bfloat16, C <= 256.
         cell, image_id, order: (T,) int64; offsets: (n_cells + 1,) int64.
@@ -124,40 +126,6 @@ def windowed_attention_fwd(
         out (T, H, C) q.dtype and lse (T, H) float32 (float64 for float64 inputs).
     """
     return torch.ops.crossdepth_ops.cuda_windowed_attention_fwd(
-        q, k, v, cell, image_id, order, offsets, n_theta, n_h, window, exclude_same_image,
-        float(scale),
-    )
-
-
-def windowed_attention_fwd_tiled(
-    q: Tensor,
-    k: Tensor,
-    v: Tensor,
-    cell: Tensor,
-    image_id: Tensor,
-    order: Tensor,
-    offsets: Tensor,
-    n_theta: int,
-    n_h: int,
-    window: int,
-    exclude_same_image: bool,
-    scale: float,
-) -> tuple[Tensor, Tensor]:
-    """The tensor-core forward for large windows (csrc/cuda/windowed_attention_fwd_tiled.cu).
-
-    ``windowed_attention_fwd`` calls it by itself when the windows are large (expected keys
-    per window ``T * window**2 / n_cells >= 128``; ``CROSSDEPTH_OPS_CUDA_FWD=warp|tiled``
-    forces a kernel). Exposed for tests and benchmarks.
-
-    Args:
-        q, k, v: (T, H, C) float16/bfloat16, C in {16, 32, 48, 64, 96, 128}; window <= 31;
-            a GPU of compute capability >= 8.0.
-        cell, image_id, order: (T,) int64; offsets: (n_cells + 1,) int64.
-
-    Returns:
-        out (T, H, C) q.dtype and lse (T, H) float32.
-    """
-    return torch.ops.crossdepth_ops.cuda_windowed_attention_fwd_tiled(
         q, k, v, cell, image_id, order, offsets, n_theta, n_h, window, exclude_same_image,
         float(scale),
     )
@@ -189,40 +157,6 @@ def windowed_attention_bwd(
         dq, dk, dv (T, H, C) q.dtype.
     """
     return torch.ops.crossdepth_ops.cuda_windowed_attention_bwd(
-        grad_out, q, k, v, out, lse, cell, image_id, order, offsets, n_theta, n_h, window,
-        exclude_same_image, float(scale),
-    )
-
-
-def windowed_attention_bwd_tiled(
-    grad_out: Tensor,
-    q: Tensor,
-    k: Tensor,
-    v: Tensor,
-    out: Tensor,
-    lse: Tensor,
-    cell: Tensor,
-    image_id: Tensor,
-    order: Tensor,
-    offsets: Tensor,
-    n_theta: int,
-    n_h: int,
-    window: int,
-    exclude_same_image: bool,
-    scale: float,
-) -> tuple[Tensor, Tensor, Tensor]:
-    """The tensor-core backward (csrc/cuda/windowed_attention_bwd_tiled.cu), EXPERIMENTAL:
-    compiled, not yet run on a GPU; ``windowed_attention_bwd`` uses it only when
-    ``CROSSDEPTH_OPS_CUDA_BWD=tiled``.
-
-    Args:
-        grad_out, q, k, v, out: (T, H, C) float16/bfloat16, C in {16, 32, 48, 64}.
-        lse: (T, H) float32 from the forward; the grid tensors as for the forward.
-
-    Returns:
-        dq, dk, dv (T, H, C) q.dtype.
-    """
-    return torch.ops.crossdepth_ops.cuda_windowed_attention_bwd_tiled(
         grad_out, q, k, v, out, lse, cell, image_id, order, offsets, n_theta, n_h, window,
         exclude_same_image, float(scale),
     )

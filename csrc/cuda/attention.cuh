@@ -53,6 +53,21 @@ inline void check_attention_inputs(const at::Tensor& q, const at::Tensor& k,
               cell.sizes(), ", ", image_id.sizes(), ", ", order.sizes());
 }
 
+// Second line of validation of the backward's extra inputs (after check_attention_inputs).
+inline void check_backward_inputs(const at::Tensor& grad_out, const at::Tensor& out,
+                                  const at::Tensor& lse, const at::Tensor& q) {
+  TORCH_CHECK(grad_out.sizes() == q.sizes() && out.sizes() == q.sizes(),
+              "grad_out and out must have the shape of q ", q.sizes(), ", got ",
+              grad_out.sizes(), " and ", out.sizes());
+  TORCH_CHECK(grad_out.scalar_type() == q.scalar_type() && out.scalar_type() == q.scalar_type(),
+              "grad_out and out must have q's dtype ", q.scalar_type(), ", got ",
+              grad_out.scalar_type(), " and ", out.scalar_type());
+  const auto lse_dtype = q.scalar_type() == at::kDouble ? at::kDouble : at::kFloat;
+  check_input(lse, "lse", lse_dtype, 2);
+  TORCH_CHECK(lse.size(0) == q.size(0) && lse.size(1) == q.size(1),
+              "lse must have shape (T, H) = ", q.sizes().slice(0, 2), ", got ", lse.sizes());
+}
+
 // D[t, h] = <grad_out[t, h], out[t, h]> ((T, H) float32, float64 for float64), one launch on
 // the current stream (windowed_attention_bwd.cu). Both inputs contiguous (T, H, C).
 at::Tensor attention_delta(const at::Tensor& grad_out, const at::Tensor& out);

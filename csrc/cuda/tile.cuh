@@ -10,6 +10,11 @@
 #include <cuda_fp16.h>
 
 #include <cstdint>
+#include <cstdlib>
+#include <cstring>
+#include <limits>
+#include <tuple>
+#include <type_traits>
 
 #include "cuda/common.cuh"
 
@@ -91,17 +96,248 @@ __device__ __forceinline__ int64_t window_position(int64_t idx, const int64_t* b
   return begin[j] + (idx - start[j]);
 }
 
+// --------------------------------------------------------------------- block building blocks
+
+// Shared-memory row stride (elements) of a staged (kKeyChunk, C) tile: conflict-free fragments.
+template <int C>
+constexpr int kLd = C + 8;
+
+// The block of an off-grid "cell" (blockIdx.x == n_cells) zeroes, for head h, the rows
+// (s * H + h) * C of a (and of b when not null) of the tokens sorted past offsets[n_cells],
+// and sets lse[s * H + h] = -inf when lse is not null.
+template <typename scalar_t, int C>
+__device__ __forceinline__ void zero_off_grid(const int64_t* __restrict__ offsets,
+                                              const int64_t* __restrict__ order, int64_t n_cells,
+                                              int64_t T, int64_t H, int64_t h, scalar_t* a,
+                                              scalar_t* b, float* lse) {
+  for (int64_t p = offsets[n_cells] + threadIdx.x; p < T; p += kTileThreads) {
+    const int64_t s = order[p];
+    const int64_t row = (s * H + h) * C;
+#pragma unroll
+    for (int i = 0; i < C; ++i) {
+      a[row + i] = static_cast<scalar_t>(0.0f);
+      if (b != nullptr) b[row + i] = static_cast<scalar_t>(0.0f);
+    }
+    if (lse != nullptr) lse[s * H + h] = -std::numeric_limits<float>::infinity();
+  }
+}
+
+// This thread's two rows (gid and gid + 8) of the warp's 16 tokens at sorted positions
+// w0 .. w0 + 15 (rows at or past `end`, or of an inactive warp, are not ok).
+struct RowTokens {
+  int64_t tok[2];
+  int64_t img[2];
+  bool ok[2];
+};
+
+__device__ __forceinline__ RowTokens row_tokens(int64_t w0, int64_t end, bool active, int gid,
+                                                const int64_t* __restrict__ order,
+                                                const int64_t* __restrict__ image_id) {
+  RowTokens rt;
+#pragma unroll
+  for (int r = 0; r < 2; ++r) {
+    const int64_t p = w0 + gid + 8 * r;
+    rt.ok[r] = active && p < end;
+    rt.tok[r] = rt.ok[r] ? order[p] : 0;
+    rt.img[r] = rt.ok[r] ? image_id[rt.tok[r]] : std::numeric_limits<int64_t>::min();
+  }
+  return rt;
+}
+
+// A fragments of the rows x[(tok * H + h) * C + :] (zeros for rows that are not ok).
+template <typename scalar_t, int C>
+__device__ __forceinline__ void load_a(const scalar_t* __restrict__ x, const RowTokens& rt,
+                                       int64_t H, int64_t h, int tig,
+                                       uint32_t (&a)[C / 16][4]) {
+#pragma unroll
+  for (int ks = 0; ks < C / 16; ++ks) {
+#pragma unroll
+    for (int j = 0; j < 4; ++j) {
+      const int r = j & 1;
+      const int64_t off = (rt.tok[r] * H + h) * C + ks * 16 + (j >> 1) * 8 + 2 * tig;
+      a[ks][j] = rt.ok[r] ? *reinterpret_cast<const uint32_t*>(x + off) : 0u;
+    }
+  }
+}
+
+// Thread tid < kKeyChunk: the token of window position k0 + tid (-1 past n_keys) into
+// sTok[tid] and its image (INT64_MIN for none) into sImg[tid]; returns the token.
+__device__ __forceinline__ int64_t stage_chunk_token(int tid, int64_t k0, int64_t n_keys,
+                                                     const int64_t* __restrict__ order,
+                                                     const int64_t* __restrict__ image_id,
+                                                     const int64_t* begin, const int64_t* start,
+                                                     int64_t* sTok, int64_t* sImg) {
+  const int64_t idx = k0 + tid;
+  const int64_t s = idx < n_keys ? order[window_position(idx, begin, start)] : -1;
+  sTok[tid] = s;
+  sImg[tid] = s >= 0 ? image_id[s] : std::numeric_limits<int64_t>::min();
+  return s;
+}
+
+// The whole block: rows (s * H + h) * C of y1 and y2 of the chunk's tokens sTok into sY1 and
+// sY2 (stride kLd<C>), as 16-byte vectors; zeros for positions past the window.
+template <typename scalar_t, int C>
+__device__ __forceinline__ void stage_chunk_rows(const int64_t* sTok,
+                                                 const scalar_t* __restrict__ y1,
+                                                 const scalar_t* __restrict__ y2, int64_t H,
+                                                 int64_t h, scalar_t* sY1, scalar_t* sY2) {
+  constexpr int VPR = C / 8;  // 16-byte vectors per row
+  for (int i = threadIdx.x; i < kKeyChunk * VPR; i += kTileThreads) {
+    const int key = i / VPR;
+    const int vec = i % VPR;
+    const int64_t s = sTok[key];
+    uint4 u1 = make_uint4(0u, 0u, 0u, 0u), u2 = make_uint4(0u, 0u, 0u, 0u);
+    if (s >= 0) {
+      const int64_t base = (s * H + h) * C + vec * 8;
+      u1 = *reinterpret_cast<const uint4*>(y1 + base);
+      u2 = *reinterpret_cast<const uint4*>(y2 + base);
+    }
+    *reinterpret_cast<uint4*>(sY1 + key * kLd<C> + vec * 8) = u1;
+    *reinterpret_cast<uint4*>(sY2 + key * kLd<C> + vec * 8) = u2;
+  }
+}
+
+// d[nt] = A sY^T: the 16 rows' products with the chunk's 64 staged rows (8 n-tiles of 8).
+template <typename scalar_t, int C>
+__device__ __forceinline__ void mma_rows_t(const uint32_t (&a)[C / 16][4],
+                                           const scalar_t* sY, int gid, int tig,
+                                           float (&d)[kKeyChunk / 8][4]) {
+#pragma unroll
+  for (int nt = 0; nt < kKeyChunk / 8; ++nt) {
+#pragma unroll
+    for (int e = 0; e < 4; ++e) d[nt][e] = 0.0f;
+#pragma unroll
+    for (int ks = 0; ks < C / 16; ++ks) {
+      const scalar_t* yr = sY + (nt * 8 + gid) * kLd<C> + ks * 16 + 2 * tig;
+      const uint32_t b[2] = {*reinterpret_cast<const uint32_t*>(yr),
+                             *reinterpret_cast<const uint32_t*>(yr + 8)};
+      mma_16816(d[nt], a[ks], b, static_cast<scalar_t*>(nullptr));
+    }
+  }
+}
+
+// acc += P sY: P the chunk's score tiles (D layout, rounded to scalar_t: tiles 2kk, 2kk + 1 are
+// the A fragment of chunk rows 16kk .. 16kk + 15), sY the staged (64, C) rows.
+template <typename scalar_t, int C>
+__device__ __forceinline__ void mma_p_rows(const float (&p)[kKeyChunk / 8][4],
+                                           const scalar_t* sY, int gid, int tig,
+                                           float (&acc)[C / 8][4]) {
+  constexpr int LD = kLd<C>;
+  scalar_t* const tag = nullptr;  // selects the pack2 / mma_16816 overload
+#pragma unroll
+  for (int kk = 0; kk < kKeyChunk / 16; ++kk) {
+    const uint32_t pa[4] = {pack2(p[2 * kk][0], p[2 * kk][1], tag),
+                            pack2(p[2 * kk][2], p[2 * kk][3], tag),
+                            pack2(p[2 * kk + 1][0], p[2 * kk + 1][1], tag),
+                            pack2(p[2 * kk + 1][2], p[2 * kk + 1][3], tag)};
+    const uint16_t* yr = reinterpret_cast<const uint16_t*>(sY) + (kk * 16 + 2 * tig) * LD + gid;
+#pragma unroll
+    for (int nt = 0; nt < C / 8; ++nt) {
+      const uint16_t* yc = yr + nt * 8;
+      const uint32_t b[2] = {pack_bits(yc[0], yc[LD]), pack_bits(yc[8 * LD], yc[9 * LD])};
+      mma_16816(acc[nt], pa, b, tag);
+    }
+  }
+}
+
+// dst[(tok * H + h) * C + :] = acc * factor[r] for this thread's ok rows r.
+template <typename scalar_t, int C>
+__device__ __forceinline__ void store_rows(scalar_t* __restrict__ dst, const RowTokens& rt,
+                                           int64_t H, int64_t h, int tig,
+                                           const float (&acc)[C / 8][4],
+                                           const float (&factor)[2]) {
+#pragma unroll
+  for (int r = 0; r < 2; ++r) {
+    if (!rt.ok[r]) continue;
+    scalar_t* row = dst + (rt.tok[r] * H + h) * C;
+#pragma unroll
+    for (int nt = 0; nt < C / 8; ++nt) {
+      *reinterpret_cast<uint32_t*>(row + nt * 8 + 2 * tig) =
+          pack2(acc[nt][2 * r] * factor[r], acc[nt][2 * r + 1] * factor[r],
+                static_cast<scalar_t*>(nullptr));
+    }
+  }
+}
+
+// ----------------------------------------------------------------------------- host helpers
+
 template <typename T>
 struct TypeTag {
   using type = T;
 };
 
-// A 16-byte aligned contiguous copy (the kernel reads K/V rows as 16-byte vectors).
+// Calls fn(TypeTag<c10::Half>) or fn(TypeTag<c10::BFloat16>) for q's dtype (checked before).
+template <typename Fn>
+void dispatch_half_types(at::ScalarType dtype, Fn&& fn) {
+  if (dtype == at::kHalf) {
+    fn(TypeTag<c10::Half>{});
+  } else {
+    fn(TypeTag<c10::BFloat16>{});
+  }
+}
+
+// Calls fn(std::integral_constant<int, C>) for the head dims the tiled kernels are built for,
+// 16, 32, 48, 64 and, when MaxC >= 128, 96 and 128.
+template <int MaxC, typename Fn>
+void dispatch_tile_dim(int64_t C, Fn&& fn) {
+  switch (C) {
+    case 16: return fn(std::integral_constant<int, 16>{});
+    case 32: return fn(std::integral_constant<int, 32>{});
+    case 48: return fn(std::integral_constant<int, 48>{});
+    case 64: return fn(std::integral_constant<int, 64>{});
+    default: break;
+  }
+  if constexpr (MaxC >= 128) {
+    if (C == 96) return fn(std::integral_constant<int, 96>{});
+    if (C == 128) return fn(std::integral_constant<int, 128>{});
+  }
+  TORCH_CHECK(false, "tiled attention kernel: unsupported head dim ", C);
+}
+
+// Whether a tiled kernel built for head dims up to max_dim (see dispatch_tile_dim) handles q
+// (float16/bfloat16, its head dim), this window (<= 31: kMaxRanges), this grid's launch
+// (n_cells + 1 blocks by H) and q's device (compute capability >= 8.0, mma.sync bf16).
+inline bool tiled_supported(const at::Tensor& q, int64_t window, int64_t n_cells,
+                            int64_t max_dim) {
+  const auto dt = q.scalar_type();
+  const int64_t C = q.size(2);
+  if (dt != at::kHalf && dt != at::kBFloat16) return false;
+  const bool dim_ok = C == 16 || C == 32 || C == 48 || C == 64 ||
+                      (max_dim >= 128 && (C == 96 || C == 128));
+  if (!dim_ok || window > 31) return false;
+  if (n_cells >= (int64_t{1} << 31) - 1 || q.size(1) > 65535) return false;
+  return at::cuda::getDeviceProperties(q.get_device())->major >= 8;
+}
+
+// Whether the environment variable `name` is set to `value` (read on every call: the kernel
+// choice variables CROSSDEPTH_OPS_CUDA_FWD / _BWD may change between calls).
+inline bool env_is(const char* name, const char* value) {
+  const char* env = std::getenv(name);
+  return env != nullptr && std::strcmp(env, value) == 0;
+}
+
+// A 16-byte aligned contiguous copy (the kernels read rows as 16-byte vectors).
 inline at::Tensor aligned_contiguous(const at::Tensor& t) {
   at::Tensor c = t.contiguous();
   if (reinterpret_cast<uintptr_t>(c.data_ptr()) % 16 != 0) c = c.clone();
   return c;
 }
+
+// The tiled kernels' entry points on validated inputs (the public *_tiled_cuda ops validate,
+// then call these; windowed_attention_fwd/bwd_cuda call them directly).
+std::tuple<at::Tensor, at::Tensor> attention_fwd_tiled(
+    const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, const at::Tensor& image_id,
+    const at::Tensor& order, const at::Tensor& offsets, const WindowGeom& g,
+    bool exclude_same_image, double scale);
+std::tuple<at::Tensor, at::Tensor, at::Tensor> attention_bwd_tiled(
+    const at::Tensor& grad_out, const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
+    const at::Tensor& out, const at::Tensor& lse, const at::Tensor& image_id,
+    const at::Tensor& order, const at::Tensor& offsets, const WindowGeom& g,
+    bool exclude_same_image, double scale);
+
+// Head dims the tiled kernels are built for.
+constexpr int64_t kFwdMaxDim = 128;
+constexpr int64_t kBwdMaxDim = 64;  // the dK/dV pass holds two accumulators per row
 
 }  // namespace tile
 }  // namespace cuda

@@ -23,11 +23,9 @@
 #include <ATen/Dispatch.h>
 #include <c10/cuda/CUDAGuard.h>
 
-#include <cstdlib>
-#include <cstring>
-
 #include "cuda/attention.cuh"
 #include "cuda/common.cuh"
+#include "cuda/tile.cuh"
 #include "ops.h"
 
 namespace crossdepth_ops {
@@ -190,25 +188,13 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> windowed_attention_bwd_cuda(
   using namespace cuda;
   const WindowGeom g = make_geom(n_theta, n_h, window, offsets);
   check_attention_inputs(q, k, v, cell, image_id, order);
+  check_backward_inputs(grad_out, out, lse, q);
   // The tiled tensor-core backward is experimental (not yet run on a GPU): opt-in only.
-  const char* env = std::getenv("CROSSDEPTH_OPS_CUDA_BWD");
-  if (env != nullptr && std::strcmp(env, "tiled") == 0 && tiled_bwd_supported(q, window) &&
-      lse.scalar_type() == at::kFloat && g.n_cells < (int64_t{1} << 31) - 1 &&
-      q.size(1) <= 65535) {
-    return windowed_attention_bwd_tiled_cuda(grad_out, q, k, v, out, lse, cell, image_id, order,
-                                             offsets, n_theta, n_h, window, exclude_same_image,
-                                             scale);
+  if (tile::env_is("CROSSDEPTH_OPS_CUDA_BWD", "tiled") &&
+      tile::tiled_supported(q, window, g.n_cells, tile::kBwdMaxDim)) {
+    return tile::attention_bwd_tiled(grad_out, q, k, v, out, lse, image_id, order, offsets, g,
+                                     exclude_same_image, scale);
   }
-  TORCH_CHECK(grad_out.sizes() == q.sizes() && out.sizes() == q.sizes(),
-              "grad_out and out must have the shape of q ", q.sizes(), ", got ",
-              grad_out.sizes(), " and ", out.sizes());
-  TORCH_CHECK(grad_out.scalar_type() == q.scalar_type() && out.scalar_type() == q.scalar_type(),
-              "grad_out and out must have q's dtype ", q.scalar_type(), ", got ",
-              grad_out.scalar_type(), " and ", out.scalar_type());
-  const auto lse_dtype = q.scalar_type() == at::kDouble ? at::kDouble : at::kFloat;
-  check_input(lse, "lse", lse_dtype, 2);
-  TORCH_CHECK(lse.size(0) == q.size(0) && lse.size(1) == q.size(1),
-              "lse must have shape (T, H) = ", q.sizes().slice(0, 2), ", got ", lse.sizes());
   const c10::cuda::CUDAGuard guard(q.device());
   const at::Tensor go = grad_out.contiguous(), oc = out.contiguous(), lc = lse.contiguous();
   const at::Tensor qc = q.contiguous(), kc = k.contiguous(), vc = v.contiguous();

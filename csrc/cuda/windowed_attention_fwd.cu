@@ -22,12 +22,11 @@
 #include <ATen/Dispatch.h>
 #include <c10/cuda/CUDAGuard.h>
 
-#include <cstdlib>
-#include <cstring>
 #include <limits>
 
 #include "cuda/attention.cuh"
 #include "cuda/common.cuh"
+#include "cuda/tile.cuh"
 #include "ops.h"
 
 namespace crossdepth_ops {
@@ -126,12 +125,10 @@ constexpr int64_t kTiledMinWindowKeys = 128;
 // CROSSDEPTH_OPS_CUDA_FWD=warp|tiled forces a kernel (benchmarks, tests); unset or "auto"
 // chooses by kTiledMinWindowKeys. "tiled" where it is not supported uses the warp kernel.
 bool use_tiled_fwd(const at::Tensor& q, int64_t window, int64_t n_cells) {
-  if (!tiled_fwd_supported(q, window)) return false;
-  if (n_cells >= (int64_t{1} << 31) - 1 || q.size(1) > 65535) return false;  // launch grid
-  const char* env = std::getenv("CROSSDEPTH_OPS_CUDA_FWD");
-  if (env != nullptr && std::strcmp(env, "warp") == 0) return false;
-  if (env != nullptr && std::strcmp(env, "tiled") == 0) return true;
-  return q.size(0) * window * window >= kTiledMinWindowKeys * n_cells;
+  if (tile::env_is("CROSSDEPTH_OPS_CUDA_FWD", "warp")) return false;
+  if (!tile::tiled_supported(q, window, n_cells, tile::kFwdMaxDim)) return false;
+  return tile::env_is("CROSSDEPTH_OPS_CUDA_FWD", "tiled") ||
+         q.size(0) * window * window >= kTiledMinWindowKeys * n_cells;
 }
 
 }  // namespace cuda
@@ -144,8 +141,8 @@ std::tuple<at::Tensor, at::Tensor> windowed_attention_fwd_cuda(
   const WindowGeom g = make_geom(n_theta, n_h, window, offsets);
   check_attention_inputs(q, k, v, cell, image_id, order);
   if (use_tiled_fwd(q, window, g.n_cells)) {
-    return windowed_attention_fwd_tiled_cuda(q, k, v, cell, image_id, order, offsets, n_theta,
-                                             n_h, window, exclude_same_image, scale);
+    return tile::attention_fwd_tiled(q, k, v, image_id, order, offsets, g, exclude_same_image,
+                                     scale);
   }
   const c10::cuda::CUDAGuard guard(q.device());
   const at::Tensor qc = q.contiguous(), kc = k.contiguous(), vc = v.contiguous();

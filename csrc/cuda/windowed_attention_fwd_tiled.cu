@@ -39,7 +39,7 @@ namespace {
 
 using namespace tile;
 
-// Fragment layouts: see cuda/tile.cuh.
+// Fragment layouts and the building blocks: see cuda/tile.cuh.
 template <typename scalar_t, int C>
 __global__ void __launch_bounds__(kTileThreads)
     attention_fwd_tiled_kernel(const scalar_t* __restrict__ q, const scalar_t* __restrict__ k,
@@ -50,16 +50,12 @@ __global__ void __launch_bounds__(kTileThreads)
                                WindowGeom g, bool exclude_same_image, float scale_log2,
                                scalar_t* __restrict__ out, float* __restrict__ lse) {
   static_assert(C % 16 == 0 && C <= 128, "C must be a multiple of 16, at most 128");
-  constexpr int KS = C / 16;        // k-steps of Q K^T
-  constexpr int NT = C / 8;         // n-tiles of the output
-  constexpr int NS = kKeyChunk / 8; // n-tiles of the scores of one chunk
-  constexpr int LD = C + 8;         // shared row stride (elements): conflict-free fragments
-  constexpr int VPR = C / 8;        // 16-byte vectors per row
+  constexpr int NT = C / 8;          // n-tiles of the output
+  constexpr int NS = kKeyChunk / 8;  // n-tiles of the scores of one chunk
   constexpr float kNegInf = -std::numeric_limits<float>::infinity();
-  constexpr int64_t kNoImage = std::numeric_limits<int64_t>::min();
 
-  __shared__ alignas(16) scalar_t sK[kKeyChunk * LD];
-  __shared__ alignas(16) scalar_t sV[kKeyChunk * LD];
+  __shared__ alignas(16) scalar_t sK[kKeyChunk * kLd<C>];
+  __shared__ alignas(16) scalar_t sV[kKeyChunk * kLd<C>];
   __shared__ int64_t sTok[kKeyChunk];
   __shared__ int64_t sImg[kKeyChunk];
   __shared__ int64_t sBegin[kMaxRanges];
@@ -75,13 +71,7 @@ __global__ void __launch_bounds__(kTileThreads)
   const int tig = lane & 3;
 
   if (c == g.n_cells) {  // tokens off the grid: out = 0, lse = -inf
-    for (int64_t p = offsets[g.n_cells] + tid; p < T; p += kTileThreads) {
-      const int64_t s = order[p];
-      scalar_t* o = out + (s * H + h) * C;
-#pragma unroll
-      for (int i = 0; i < C; ++i) o[i] = static_cast<scalar_t>(0.0f);
-      lse[s * H + h] = kNegInf;
-    }
+    zero_off_grid<scalar_t, C>(offsets, order, g.n_cells, T, H, h, out, nullptr, lse);
     return;
   }
   const int64_t qb = offsets[c];
@@ -90,33 +80,14 @@ __global__ void __launch_bounds__(kTileThreads)
 
   if (tid == 0) window_ranges(c, g, offsets, sBegin, sStart, &sRanges);
   __syncthreads();
-  const int n_ranges = sRanges;
-  const int64_t n_keys = sStart[n_ranges];
+  const int64_t n_keys = sStart[sRanges];
 
   for (int64_t q0 = qb; q0 < qe; q0 += kTileWarps * kRowsPerWarp) {
     const int64_t w0 = q0 + warp * kRowsPerWarp;
     const bool active = w0 < qe;  // warp-uniform
-    // This thread's two query rows: gid and gid + 8 of the warp's 16.
-    int64_t tq[2], qimg[2];
-    bool qok[2];
-#pragma unroll
-    for (int r = 0; r < 2; ++r) {
-      const int64_t p = w0 + gid + 8 * r;
-      qok[r] = active && p < qe;
-      tq[r] = qok[r] ? order[p] : 0;
-      qimg[r] = qok[r] ? image_id[tq[r]] : kNoImage;
-    }
-    uint32_t qa[KS][4];
-#pragma unroll
-    for (int ks = 0; ks < KS; ++ks) {
-#pragma unroll
-      for (int j = 0; j < 4; ++j) {
-        const int r = j & 1;
-        const int col = ks * 16 + (j >> 1) * 8 + 2 * tig;
-        qa[ks][j] = qok[r] ? *reinterpret_cast<const uint32_t*>(q + (tq[r] * H + h) * C + col)
-                           : 0u;
-      }
-    }
+    const RowTokens rt = row_tokens(w0, qe, active, gid, order, image_id);
+    uint32_t qa[C / 16][4];
+    load_a<scalar_t, C>(q, rt, H, h, tig, qa);
     float o[NT][4];
 #pragma unroll
     for (int nt = 0; nt < NT; ++nt) {
@@ -127,46 +98,18 @@ __global__ void __launch_bounds__(kTileThreads)
     float l[2] = {0.0f, 0.0f};
 
     for (int64_t k0 = 0; k0 < n_keys; k0 += kKeyChunk) {
-      __syncthreads();  // the previous chunk is consumed (and sStart/sBegin were read)
+      __syncthreads();  // the previous chunk is consumed
       if (tid < kKeyChunk) {
-        const int64_t idx = k0 + tid;
-        int64_t s = -1;
-        if (idx < n_keys) s = order[window_position(idx, sBegin, sStart)];
-        sTok[tid] = s;
-        sImg[tid] = s >= 0 ? image_id[s] : kNoImage;
+        stage_chunk_token(tid, k0, n_keys, order, image_id, sBegin, sStart, sTok, sImg);
       }
       __syncthreads();
-      for (int i = tid; i < kKeyChunk * VPR; i += kTileThreads) {
-        const int key = i / VPR;
-        const int vec = i % VPR;
-        const int64_t s = sTok[key];
-        uint4 kv = make_uint4(0u, 0u, 0u, 0u);
-        uint4 vv = make_uint4(0u, 0u, 0u, 0u);
-        if (s >= 0) {
-          const int64_t base = (s * H + h) * C + vec * 8;
-          kv = *reinterpret_cast<const uint4*>(k + base);
-          vv = *reinterpret_cast<const uint4*>(v + base);
-        }
-        *reinterpret_cast<uint4*>(sK + key * LD + vec * 8) = kv;
-        *reinterpret_cast<uint4*>(sV + key * LD + vec * 8) = vv;
-      }
+      stage_chunk_rows<scalar_t, C>(sTok, k, v, H, h, sK, sV);
       __syncthreads();
       if (!active) continue;
 
       // Scores of the warp's 16 queries against the chunk's 64 keys.
       float sc[NS][4];
-#pragma unroll
-      for (int nt = 0; nt < NS; ++nt) {
-#pragma unroll
-        for (int e = 0; e < 4; ++e) sc[nt][e] = 0.0f;
-#pragma unroll
-        for (int ks = 0; ks < KS; ++ks) {
-          const scalar_t* kr = sK + (nt * 8 + gid) * LD + ks * 16 + 2 * tig;
-          const uint32_t b[2] = {*reinterpret_cast<const uint32_t*>(kr),
-                                 *reinterpret_cast<const uint32_t*>(kr + 8)};
-          mma_16816(sc[nt], qa[ks], b, static_cast<scalar_t*>(nullptr));
-        }
-      }
+      mma_rows_t<scalar_t, C>(qa, sK, gid, tig, sc);
       // Mask (key off the list, same image) and scale into the exp2 domain.
       float mx[2] = {kNegInf, kNegInf};
 #pragma unroll
@@ -175,8 +118,8 @@ __global__ void __launch_bounds__(kTileThreads)
         for (int e = 0; e < 4; ++e) {
           const int r = e >> 1;
           const int key = nt * 8 + 2 * tig + (e & 1);
-          const int64_t kimg = sImg[key];
-          const bool ok = qok[r] && sTok[key] >= 0 && !(exclude_same_image && kimg == qimg[r]);
+          const bool ok =
+              rt.ok[r] && sTok[key] >= 0 && !(exclude_same_image && sImg[key] == rt.img[r]);
           sc[nt][e] = ok ? sc[nt][e] * scale_log2 : kNegInf;
           mx[r] = fmaxf(mx[r], sc[nt][e]);
         }
@@ -206,42 +149,22 @@ __global__ void __launch_bounds__(kTileThreads)
           l[e >> 1] += p;
         }
       }
-      // O += P V: the score tiles 2kk, 2kk+1 are the A fragment of keys 16kk .. 16kk+15.
-#pragma unroll
-      for (int kk = 0; kk < kKeyChunk / 16; ++kk) {
-        const uint32_t pa[4] = {
-            pack2(sc[2 * kk][0], sc[2 * kk][1], static_cast<scalar_t*>(nullptr)),
-            pack2(sc[2 * kk][2], sc[2 * kk][3], static_cast<scalar_t*>(nullptr)),
-            pack2(sc[2 * kk + 1][0], sc[2 * kk + 1][1], static_cast<scalar_t*>(nullptr)),
-            pack2(sc[2 * kk + 1][2], sc[2 * kk + 1][3], static_cast<scalar_t*>(nullptr))};
-        const uint16_t* vr = reinterpret_cast<const uint16_t*>(sV) + (kk * 16 + 2 * tig) * LD + gid;
-#pragma unroll
-        for (int nt = 0; nt < NT; ++nt) {
-          const uint16_t* vc = vr + nt * 8;
-          const uint32_t b[2] = {pack_bits(vc[0], vc[LD]), pack_bits(vc[8 * LD], vc[9 * LD])};
-          mma_16816(o[nt], pa, b, static_cast<scalar_t*>(nullptr));
-        }
-      }
+      mma_p_rows<scalar_t, C>(sc, sV, gid, tig, o);  // O += P V
     }
     if (!active) continue;
+    float inv[2];
 #pragma unroll
     for (int r = 0; r < 2; ++r) {
       l[r] += __shfl_xor_sync(0xffffffffu, l[r], 1);
       l[r] += __shfl_xor_sync(0xffffffffu, l[r], 2);
+      inv[r] = l[r] > 0.0f ? 1.0f / l[r] : 0.0f;
     }
+    store_rows<scalar_t, C>(out, rt, H, h, tig, o, inv);
 #pragma unroll
     for (int r = 0; r < 2; ++r) {
-      if (!qok[r]) continue;
-      const bool any = l[r] > 0.0f;
-      const float inv = any ? 1.0f / l[r] : 0.0f;
-      scalar_t* orow = out + (tq[r] * H + h) * C;
-#pragma unroll
-      for (int nt = 0; nt < NT; ++nt) {
-        *reinterpret_cast<uint32_t*>(orow + nt * 8 + 2 * tig) =
-            pack2(o[nt][2 * r] * inv, o[nt][2 * r + 1] * inv, static_cast<scalar_t*>(nullptr));
-      }
-      if (tig == 0) {
-        lse[tq[r] * H + h] = any ? (m[r] + log2f(l[r])) * 0.69314718055994531f : kNegInf;
+      if (rt.ok[r] && tig == 0) {
+        lse[rt.tok[r] * H + h] =
+            l[r] > 0.0f ? (m[r] + log2f(l[r])) * 0.69314718055994531f : kNegInf;
       }
     }
   }
@@ -258,38 +181,39 @@ void launch_fwd_tiled(const at::Tensor& q, const at::Tensor& k, const at::Tensor
                                             at::cuda::getCurrentCUDAStream()>>>(
       q.data_ptr<scalar_t>(), k.data_ptr<scalar_t>(), v.data_ptr<scalar_t>(),
       image_id.data_ptr<int64_t>(), order.data_ptr<int64_t>(), offsets.data_ptr<int64_t>(), T,
-      H, g, exclude_same_image, static_cast<float>(scale * 1.4426950408889634), // log2(e)
+      H, g, exclude_same_image, static_cast<float>(scale * 1.4426950408889634),  // log2(e)
       out.data_ptr<scalar_t>(), lse.data_ptr<float>());
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
 
-// Calls fn(std::integral_constant<int, C>) for the head dims the tiled kernel is built for.
-template <typename scalar_t, typename Fn>
-void dispatch_tile_dim(int64_t C, Fn&& fn) {
-  switch (C) {
-    case 16: fn(std::integral_constant<int, 16>{}); break;
-    case 32: fn(std::integral_constant<int, 32>{}); break;
-    case 48: fn(std::integral_constant<int, 48>{}); break;
-    case 64: fn(std::integral_constant<int, 64>{}); break;
-    case 96: fn(std::integral_constant<int, 96>{}); break;
-    case 128: fn(std::integral_constant<int, 128>{}); break;
-    default: TORCH_CHECK(false, "windowed_attention_fwd_tiled: unsupported head dim ", C);
-  }
-}
-
 }  // namespace
 
-bool tiled_fwd_supported(const at::Tensor& q, int64_t window) {
-  const auto dt = q.scalar_type();
-  const int64_t C = q.size(2);
-  if (dt != at::kHalf && dt != at::kBFloat16) return false;
-  if (!(C == 16 || C == 32 || C == 48 || C == 64 || C == 96 || C == 128) || window > 31) {
-    return false;
-  }
-  const auto* prop = at::cuda::getDeviceProperties(q.get_device());
-  return prop->major >= 8;
+namespace tile {
+
+std::tuple<at::Tensor, at::Tensor> attention_fwd_tiled(
+    const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, const at::Tensor& image_id,
+    const at::Tensor& order, const at::Tensor& offsets, const WindowGeom& g,
+    bool exclude_same_image, double scale) {
+  const c10::cuda::CUDAGuard guard(q.device());
+  const at::Tensor qc = aligned_contiguous(q), kc = aligned_contiguous(k),
+                   vc = aligned_contiguous(v);
+  const at::Tensor img = image_id.contiguous(), ord = order.contiguous(),
+                   offs = offsets.contiguous();
+  const int64_t T = q.size(0), H = q.size(1), C = q.size(2);
+  at::Tensor out = at::empty({T, H, C}, q.options().memory_format(at::MemoryFormat::Contiguous));
+  at::Tensor lse = at::empty({T, H}, q.options().dtype(at::kFloat));
+  if (T * H == 0) return {out, lse};
+  dispatch_half_types(q.scalar_type(), [&](auto tag) {
+    using scalar_t = typename decltype(tag)::type;
+    dispatch_tile_dim<kFwdMaxDim>(C, [&](auto cc) {
+      launch_fwd_tiled<scalar_t, decltype(cc)::value>(qc, kc, vc, img, ord, offs, g,
+                                                      exclude_same_image, scale, out, lse);
+    });
+  });
+  return {out, lse};
 }
 
+}  // namespace tile
 }  // namespace cuda
 
 std::tuple<at::Tensor, at::Tensor> windowed_attention_fwd_tiled_cuda(
@@ -299,34 +223,13 @@ std::tuple<at::Tensor, at::Tensor> windowed_attention_fwd_tiled_cuda(
   using namespace cuda;
   const WindowGeom g = make_geom(n_theta, n_h, window, offsets);
   check_attention_inputs(q, k, v, cell, image_id, order);
-  TORCH_CHECK(tiled_fwd_supported(q, window),
+  TORCH_CHECK(tile::tiled_supported(q, window, g.n_cells, tile::kFwdMaxDim),
               "windowed_attention_fwd_tiled: needs float16/bfloat16 q, k, v, C in {16, 32, 48, "
-              "64, 96, 128}, window <= 31 and a GPU of compute capability >= 8.0; got dtype ",
+              "64, 96, 128}, window <= 31, fewer than 2^31 - 1 cells, at most 65535 heads and a "
+              "GPU of compute capability >= 8.0; got dtype ",
               q.scalar_type(), ", C = ", q.size(2), ", window = ", window);
-  TORCH_CHECK(g.n_cells < (int64_t{1} << 31) - 1 && q.size(1) <= 65535,
-              "windowed_attention_fwd_tiled: too many cells or heads for the launch grid");
-  const c10::cuda::CUDAGuard guard(q.device());
-  const at::Tensor qc = tile::aligned_contiguous(q), kc = tile::aligned_contiguous(k),
-                   vc = tile::aligned_contiguous(v);
-  const at::Tensor img = image_id.contiguous(), ord = order.contiguous(),
-                   offs = offsets.contiguous();
-  const int64_t T = q.size(0), H = q.size(1), C = q.size(2);
-  at::Tensor out = at::empty({T, H, C}, q.options().memory_format(at::MemoryFormat::Contiguous));
-  at::Tensor lse = at::empty({T, H}, q.options().dtype(at::kFloat));
-  if (T * H == 0) return {out, lse};
-  const auto launch = [&](auto tag) {
-    using scalar_t = typename decltype(tag)::type;
-    dispatch_tile_dim<scalar_t>(C, [&](auto cc) {
-      launch_fwd_tiled<scalar_t, decltype(cc)::value>(qc, kc, vc, img, ord, offs, g,
-                                                      exclude_same_image, scale, out, lse);
-    });
-  };
-  if (q.scalar_type() == at::kHalf) {
-    launch(tile::TypeTag<c10::Half>{});
-  } else {
-    launch(tile::TypeTag<c10::BFloat16>{});
-  }
-  return {out, lse};
+  return tile::attention_fwd_tiled(q, k, v, image_id, order, offsets, g, exclude_same_image,
+                                   scale);
 }
 
 }  // namespace crossdepth_ops

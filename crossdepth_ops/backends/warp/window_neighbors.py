@@ -28,29 +28,46 @@ def window_funcs() -> SimpleNamespace:
     wp = _runtime.warp()
 
     @wp.func
-    def window_rows(c: wp.int64, n_theta: int, n_h: int, r: int):
-        """(first row cell index of frame f, first row v', last row v', u) of cell c's window."""
+    def window_span(c: wp.int64, n_theta: int, n_h: int, r: int):
+        """Cell c's window as (cell index of row 0 of its frame, first row v', last row v',
+        first column of segment 0, end column of segment 0, end column of segment 1), the
+        divisions done once per token. A row's window cells start at (u - r) mod n_theta and
+        run over min(2r + 1, n_theta) cells; segment 0 runs up to the end of the row, segment 1
+        (columns 0 .. end1) holds what wraps past it and is empty when end1 is 0."""
         plane = wp.int64(n_h) * wp.int64(n_theta)
         f = c // plane
-        v = int((c // wp.int64(n_theta)) % wp.int64(n_h))
-        u = int(c % wp.int64(n_theta))
-        return f * plane, wp.max(v - r, 0), wp.min(v + r, n_h - 1), u
+        in_plane = c - f * plane
+        v = int(in_plane // wp.int64(n_theta))
+        start = int(in_plane) - v * n_theta - r
+        if start < 0:
+            start = (start % n_theta + n_theta) % n_theta
+        stop = start + wp.min(2 * r + 1, n_theta)
+        return (
+            f * plane,
+            wp.max(v - r, 0),
+            wp.min(v + r, n_h - 1),
+            start,
+            wp.min(stop, n_theta),
+            wp.max(stop - n_theta, 0),
+        )
 
     @wp.func
-    def row_segment(frame_base: wp.int64, row: int, u: int, r: int, n_theta: int, segment: int):
-        """Cells [begin, end) of segment 0 or 1 of a window row, in canonical (d ascending) order.
-
-        The row's window cells start at (u - r) mod n_theta and run over min(2r + 1, n_theta)
-        cells; segment 0 runs up to the end of the row, segment 1 holds what wraps past it
-        (empty when nothing wraps). Cells of a segment are consecutive, so its tokens are the
-        consecutive sorted positions [offsets[begin], offsets[end]).
-        """
-        start = ((u - r) % n_theta + n_theta) % n_theta
-        stop = start + wp.min(2 * r + 1, n_theta)
+    def segment_bounds(
+        offsets: wp.array(dtype=wp.int64),
+        frame_base: wp.int64,
+        row: int,
+        n_theta: int,
+        segment: int,
+        start: int,
+        end0: int,
+        end1: int,
+    ):
+        """Sorted positions [begin, end) of segment 0 or 1 of a window row (see window_span), in
+        canonical (d ascending) order: a segment's cells are consecutive, so are its tokens."""
         row_base = frame_base + wp.int64(row) * wp.int64(n_theta)
         if segment == 0:
-            return row_base + wp.int64(start), row_base + wp.int64(wp.min(stop, n_theta))
-        return row_base, row_base + wp.int64(wp.max(stop - n_theta, 0))
+            return int(offsets[row_base + wp.int64(start)]), int(offsets[row_base + wp.int64(end0)])
+        return int(offsets[row_base]), int(offsets[row_base + wp.int64(end1)])
 
     @wp.func
     def is_candidate(t: int, s: int, image_id: wp.array(dtype=wp.int64), exclude_same_image: bool):
@@ -58,7 +75,7 @@ def window_funcs() -> SimpleNamespace:
         return not exclude_same_image or image_id[s] != image_id[t]
 
     return SimpleNamespace(
-        window_rows=window_rows, row_segment=row_segment, is_candidate=is_candidate
+        window_span=window_span, segment_bounds=segment_bounds, is_candidate=is_candidate
     )
 
 
@@ -67,9 +84,9 @@ def _kernels() -> SimpleNamespace:
     """Compile-on-first-launch kernels (integer only: one instance each)."""
     wp = _runtime.warp()
     funcs = window_funcs()
-    window_rows, row_segment, is_candidate = (
-        funcs.window_rows,
-        funcs.row_segment,
+    window_span, segment_bounds, is_candidate = (
+        funcs.window_span,
+        funcs.segment_bounds,
         funcs.is_candidate,
     )
 
@@ -90,11 +107,13 @@ def _kernels() -> SimpleNamespace:
         c = cell[t]
         n = wp.int64(0)
         if c >= wp.int64(0):
-            frame_base, row_first, row_last, u = window_rows(c, n_theta, n_h, r)
+            frame_base, row_first, row_last, start, end0, end1 = window_span(c, n_theta, n_h, r)
             for row in range(row_first, row_last + 1):
                 for segment in range(2):
-                    begin, end = row_segment(frame_base, row, u, r, n_theta, segment)
-                    for p in range(int(offsets[begin]), int(offsets[end])):
+                    begin, end = segment_bounds(
+                        offsets, frame_base, row, n_theta, segment, start, end0, end1
+                    )
+                    for p in range(begin, end):
                         if is_candidate(t, int(order[p]), image_id, exclude_same_image):
                             n += wp.int64(1)
         count[t] = n
@@ -118,11 +137,13 @@ def _kernels() -> SimpleNamespace:
         if c < wp.int64(0):
             return
         at = nbr_offsets[t]
-        frame_base, row_first, row_last, u = window_rows(c, n_theta, n_h, r)
+        frame_base, row_first, row_last, start, end0, end1 = window_span(c, n_theta, n_h, r)
         for row in range(row_first, row_last + 1):
             for segment in range(2):
-                begin, end = row_segment(frame_base, row, u, r, n_theta, segment)
-                for p in range(int(offsets[begin]), int(offsets[end])):
+                begin, end = segment_bounds(
+                    offsets, frame_base, row, n_theta, segment, start, end0, end1
+                )
+                for p in range(begin, end):
                     s = order[p]
                     if is_candidate(t, int(s), image_id, exclude_same_image):
                         nbr_index[at] = s

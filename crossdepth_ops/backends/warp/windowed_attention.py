@@ -112,9 +112,9 @@ def _kernels() -> SimpleNamespace:
     """Compile-on-first-launch kernels, one float32 and one float64 overload of each."""
     wp = _runtime.warp()
     funcs = window_funcs()
-    window_rows, row_segment, is_candidate = (
-        funcs.window_rows,
-        funcs.row_segment,
+    window_span, segment_bounds, is_candidate = (
+        funcs.window_span,
+        funcs.segment_bounds,
         funcs.is_candidate,
     )
 
@@ -192,11 +192,15 @@ def _kernels() -> SimpleNamespace:
             total[t, h] = zero
         cell_t = cell[t]
         if cell_t >= wp.int64(0):
-            frame_base, row_first, row_last, u = window_rows(cell_t, n_theta, n_h, r)
+            frame_base, row_first, row_last, start, end0, end1 = window_span(
+                cell_t, n_theta, n_h, r
+            )
             for row in range(row_first, row_last + 1):
                 for segment in range(2):
-                    begin, end = row_segment(frame_base, row, u, r, n_theta, segment)
-                    for p in range(int(offsets[begin]), int(offsets[end])):
+                    begin, end = segment_bounds(
+                        offsets, frame_base, row, n_theta, segment, start, end0, end1
+                    )
+                    for p in range(begin, end):
                         j = int(order[p])
                         if is_candidate(t, j, image_id, exclude_same_image):
                             for h in range(h_first, h_end):
@@ -259,11 +263,13 @@ def _kernels() -> SimpleNamespace:
         cell_x = cell[x]
         if cell_x < wp.int64(0):
             return
-        frame_base, row_first, row_last, u = window_rows(cell_x, n_theta, n_h, r)
+        frame_base, row_first, row_last, start, end0, end1 = window_span(cell_x, n_theta, n_h, r)
         for row in range(row_first, row_last + 1):
             for segment in range(2):
-                begin, end = row_segment(frame_base, row, u, r, n_theta, segment)
-                for p in range(int(offsets[begin]), int(offsets[end])):
+                begin, end = segment_bounds(
+                    offsets, frame_base, row, n_theta, segment, start, end0, end1
+                )
+                for p in range(begin, end):
                     y = int(order[p])
                     if is_candidate(x, y, image_id, exclude_same_image):
                         for h in range(h_first, h_end):
@@ -359,7 +365,6 @@ def _row_kernels(head_dim: int) -> SimpleNamespace:
     - the backward recognises a token without candidates by lse = -inf (the forward's value
       exactly for an empty candidate set) and writes its zero gradients without walking its
       window (66% of the paper rig's tokens);
-    - the window geometry's divisions are done once per token (``window_span``), not per row;
     - the backward's exponentials are ``fast_exp`` (inlined, see _EXP_SNIPPET), so the rows it
       holds in vector registers are not spilled around two libm calls per pair and head (the
       backward kernel about 10% faster; in the forward the same change measured slower, so
@@ -370,7 +375,11 @@ def _row_kernels(head_dim: int) -> SimpleNamespace:
     """
     wp = _runtime.warp()
     funcs = window_funcs()
-    is_candidate = funcs.is_candidate
+    window_span, segment_bounds, is_candidate = (
+        funcs.window_span,
+        funcs.segment_bounds,
+        funcs.is_candidate,
+    )
     module = __name__ if head_dim in PRELOADED_HEAD_DIMS else f"{__name__}_c{head_dim}"
     n_chunks = head_dim // ROW_LANES
     fast_exp = _fast_exp()
@@ -383,47 +392,6 @@ def _row_kernels(head_dim: int) -> SimpleNamespace:
         for i in range(1, n_chunks):
             acc = acc + prod[i]
         return ((acc[0] + acc[4]) + (acc[2] + acc[6])) + ((acc[1] + acc[5]) + (acc[3] + acc[7]))
-
-    @wp.func(module=module)
-    def window_span(c: wp.int64, n_theta: int, n_h: int, r: int):
-        """Cell c's window as (cell index of row 0 of its frame, first row v', last row v',
-        first column of segment 0, end column of segment 0, end column of segment 1): the
-        geometry of window_neighbors.row_segment with its divisions done once per token, not
-        per row. Segment 1 (what wraps past n_theta) starts at column 0 and is empty when its
-        end column is 0."""
-        plane = wp.int64(n_h) * wp.int64(n_theta)
-        f = c // plane
-        in_plane = c - f * plane
-        v = int(in_plane // wp.int64(n_theta))
-        start = int(in_plane) - v * n_theta - r
-        if start < 0:
-            start = (start % n_theta + n_theta) % n_theta
-        stop = start + wp.min(2 * r + 1, n_theta)
-        return (
-            f * plane,
-            wp.max(v - r, 0),
-            wp.min(v + r, n_h - 1),
-            start,
-            wp.min(stop, n_theta),
-            wp.max(stop - n_theta, 0),
-        )
-
-    @wp.func(module=module)
-    def segment_bounds(
-        offsets: wp.array(dtype=wp.int64),
-        frame_base: wp.int64,
-        row: int,
-        n_theta: int,
-        segment: int,
-        start: int,
-        end0: int,
-        end1: int,
-    ):
-        """Sorted positions [begin, end) of segment 0 or 1 of a window row (see window_span)."""
-        row_base = frame_base + wp.int64(row) * wp.int64(n_theta)
-        if segment == 0:
-            return int(offsets[row_base + wp.int64(start)]), int(offsets[row_base + wp.int64(end0)])
-        return int(offsets[row_base]), int(offsets[row_base + wp.int64(end1)])
 
     @wp.func(module=module)
     def part_token(part: int, n_parts: int, i: int):
