@@ -34,7 +34,10 @@ if has build; then
     fi
 fi
 if has test; then
-    timeout "${T_TEST:-400}" $PY -m pytest -v --tb=short -p no:cacheprovider ${TESTS:-tests/test_cuda_backend.py} --timeout=120 \
+    ptimeout=""
+    $PY -c "import pytest_timeout" 2>/dev/null && ptimeout="--timeout=120"
+    # shellcheck disable=SC2086
+    timeout "${T_TEST:-400}" $PY -m pytest -v --tb=short -p no:cacheprovider ${TESTS:-tests/test_cuda_backend.py} $ptimeout \
         --junitxml="$LOG/tests.xml" > "$LOG/tests.log" 2>&1
     summary "tests rc=$? $(tail -1 "$LOG/tests.log")"
     grep -E "(FAILED|ERROR)" "$LOG/tests.log" | grep -v "^FAILED\|^ERROR" | head -30
