@@ -17,6 +17,8 @@ ATTENTION_DTYPES: dict[str, tuple[torch.dtype, ...]] = {
     "cuda": checks.FLOAT_DTYPES,
     "warp": (torch.float32, torch.float64),
 }
+# Largest head dim C per backend (None: any). The CUDA kernels keep C / 32 channels per lane.
+ATTENTION_MAX_HEAD_DIM: dict[str, int | None] = {"torch": None, "cuda": 256, "warp": None}
 
 
 def _frame_count(frame_id: Tensor | None, n_frames: int | None) -> int:
@@ -257,6 +259,12 @@ def windowed_attention(
     grid = _check_grid(grid)
     name = resolve_backend(backend, grid.device)
     checks.check_qkv(q, k, v, grid.n_tokens, grid.device, ATTENTION_DTYPES[name], name)
+    max_dim = ATTENTION_MAX_HEAD_DIM[name]
+    if max_dim is not None and q.shape[-1] > max_dim:
+        raise ValueError(
+            f"q: the {name!r} backend supports head dims C <= {max_dim}, got C = {q.shape[-1]} "
+            "(backend='torch' has no limit)"
+        )
     if scale is None:
         scale = q.shape[-1] ** -0.5
     elif isinstance(scale, bool) or not isinstance(scale, (int, float)) or not math.isfinite(scale):

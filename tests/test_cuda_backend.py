@@ -25,6 +25,7 @@ from crossdepth_ops.ops import custom_ops
 from crossdepth_ops.rigs import make_rig
 
 from .helpers import grid_args, grid_from_cells, rel_err
+from .test_cylinder_bin import extreme_h_cases
 
 DEV = torch.device("cuda")
 _REASON = cuda_backend.availability(DEV)
@@ -200,6 +201,18 @@ def test_cylinder_bin_edge_cases(dtype, n_h, fixed_range):
         assert got[1][2].abs().sum() == 0
 
 
+@pytest.mark.parametrize("case", range(3))
+def test_cylinder_bin_extreme_h_stays_on_the_grid(case):
+    pts, h_range, expected_v = extreme_h_cases()[case]
+    cell, _ = cdo.cylinder_bin(
+        pts.to(DEV), n_theta=4, n_h=8,
+        h_range=None if h_range is None else h_range.to(DEV), backend="cuda",
+    )
+    ref, _ = cdo.cylinder_bin(pts, n_theta=4, n_h=8, h_range=h_range, backend="torch")
+    assert torch.equal(cell.cpu(), ref)
+    assert (cell.cpu() // 4).tolist() == expected_v
+
+
 def test_cylinder_bin_out_of_range_frame_is_invalid_not_out_of_bounds():
     points = torch.tensor([[1.0, 2.0, 0.5], [2.0, -1.0, 0.1], [1.0, 1.0, 1.0]], device=DEV)
     frame_id = torch.tensor([0, 5, -1], device=DEV)
@@ -316,6 +329,26 @@ def test_attention_non_contiguous_inputs():
     got = cdo.windowed_attention(q, k, v, grid, backend="cuda")
     want = cdo.windowed_attention(q.contiguous(), k, v, grid, backend="cuda")
     assert got.is_contiguous() and torch.equal(got, want)
+
+
+def test_head_dim_beyond_the_kernels_is_a_clear_error():
+    points, image_id, _ = _rig_tokens("paper", 1)
+    grid = cdo.build_grid(points.cuda(), image_id.cuda(), backend="cuda")
+    q = torch.randn(grid.n_tokens, 2, 264, device=DEV)
+    with pytest.raises(ValueError, match=r"q: the 'cuda' backend supports head dims C <= 256"):
+        cdo.windowed_attention(q, q, q, grid, backend="cuda")
+
+
+def test_raw_ops_reject_inputs_on_another_device():
+    points, image_id, _ = _rig_tokens("paper", 1)
+    grid = cdo.build_grid(points.cuda(), image_id.cuda(), backend="cuda")
+    q = torch.randn(grid.n_tokens, 2, 16, device=DEV)
+    args = (grid.cell, grid.image_id, grid.order, grid.offsets, grid.n_theta, grid.n_h, 5, True)
+    with pytest.raises(RuntimeError, match="k and v must be on q's device"):
+        torch.ops.crossdepth_ops.cuda_windowed_attention_fwd(q, q.cpu(), q, *args, 0.25)
+    cpu_order = (grid.cell, grid.image_id, grid.order.cpu(), *args[3:])
+    with pytest.raises(RuntimeError, match="order must be (a CUDA tensor|on)"):
+        torch.ops.crossdepth_ops.cuda_windowed_attention_fwd(q, q, q, *cpu_order, 0.25)
 
 
 def test_gradcheck_float64_on_gpu():

@@ -143,3 +143,29 @@ def test_deterministic(cpu_backend):
 def test_empty_input(cpu_backend):
     cell, h_range = cdo.cylinder_bin(torch.zeros(0, 3), backend=cpu_backend)
     assert cell.shape == (0,) and h_range.tolist() == [[0.0, 0.0]]
+
+
+def extreme_h_cases() -> list[tuple[torch.Tensor, torch.Tensor | None, list[int]]]:
+    """(points, fixed h_range or None, expected v per token) where h or the arithmetic
+    leaves the finite range: every valid token still gets a cell on the grid."""
+    f32, f64 = torch.float32, torch.float64
+    return [
+        # h = 3e38 / 1e-5 overflows float32 to +inf: span = inf, v = (h - h_min) / inf is 0
+        # for finite h and NaN for the infinite one, which lands in row 0.
+        (torch.tensor([[1e-5, 0.0, 3e38], [1.0, 0.0, 0.5], [0.0, 1.0, -0.5]], dtype=f32),
+         None, [0, 0, 0]),
+        # A given range far below/above the tokens: v overflows int64 before the clamp.
+        (torch.tensor([[1.0, 0.0, 1e10], [1.0, 0.0, -1e10], [1.0, 0.0, 3e-12]], dtype=f64),
+         torch.tensor([0.0, 1e-11], dtype=f64), [7, 0, 2]),
+        # A NaN in a given range: no comparison holds, the tokens land in row 0.
+        (torch.tensor([[1.0, 0.0, 0.3], [0.0, 1.0, 0.7]], dtype=f64),
+         torch.tensor([NAN, 1.0], dtype=f64), [0, 0]),
+    ]
+
+
+@pytest.mark.parametrize("case", range(3))
+def test_extreme_h_stays_on_the_grid(cpu_backend, case):
+    pts, h_range, expected_v = extreme_h_cases()[case]
+    cell, _ = cdo.cylinder_bin(pts, n_theta=4, n_h=8, h_range=h_range, backend=cpu_backend)
+    assert ((cell >= 0) & (cell < 4 * 8)).all(), cell
+    assert (cell // 4).tolist() == expected_v

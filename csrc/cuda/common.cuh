@@ -42,6 +42,15 @@ inline void check_input(const at::Tensor& t, const char* name, at::ScalarType dt
   TORCH_CHECK(t.dim() == dim, name, " must have ", dim, " dimensions, got shape ", t.sizes());
 }
 
+// check_input, and t on `device` (the op's other inputs'): a kernel must not read a tensor of
+// another GPU through a pointer of this one.
+inline void check_input(const at::Tensor& t, const char* name, at::ScalarType dtype,
+                        int64_t dim, const at::Device& device) {
+  check_input(t, name, dtype, dim);
+  TORCH_CHECK(t.device() == device, name, " must be on ", device, " (the other inputs'), got ",
+              t.device());
+}
+
 // Sum over the 32 lanes of a warp; every lane gets the total. The butterfly order is
 // fixed, so the result is bit-identical run to run.
 template <typename acc_t>
@@ -76,11 +85,11 @@ __device__ __forceinline__ bool on_grid(int64_t cell, const WindowGeom& g) {
 
 // The window of a grid whose bucket offsets are `offsets` ((n_frames * n_h * n_theta + 1,)).
 inline WindowGeom make_geom(int64_t n_theta, int64_t n_h, int64_t window,
-                            const at::Tensor& offsets) {
+                            const at::Tensor& offsets, const at::Device& device) {
   TORCH_CHECK(n_theta >= 1 && n_h >= 1, "n_theta and n_h must be >= 1, got ", n_theta, " and ",
               n_h);
   TORCH_CHECK(window >= 1 && window % 2 == 1, "window must be odd and >= 1, got ", window);
-  check_input(offsets, "offsets", at::kLong, 1);
+  check_input(offsets, "offsets", at::kLong, 1, device);
   const int64_t plane = n_h * n_theta;
   const int64_t n_cells = offsets.size(0) - 1;
   TORCH_CHECK(n_cells >= plane && n_cells % plane == 0,

@@ -102,7 +102,9 @@ __global__ void reduce_range_kernel(const scalar_t* __restrict__ points,
   const int64_t f = frame_id[t];
   scalar_t theta, h;
   if (!project(points + 3 * t, valid[t], f, n_frames, theta, h)) return;
-  const unsigned long long e = encode(h);
+  // -0 and +0 are one value for min/max: encode +0, so a frame's range never reports -0
+  // (the Warp backend does the same).
+  const unsigned long long e = encode(add_rn(h, scalar_t(0)));
   atomicMin(enc + 2 * f, e);
   atomicMax(enc + 2 * f + 1, e);
 }
@@ -170,8 +172,8 @@ std::tuple<at::Tensor, at::Tensor> cylinder_bin_cuda(const at::Tensor& points,
   TORCH_CHECK(points.dim() == 2 && points.size(1) == 3, "points must have shape (T, 3), got ",
               points.sizes());
   const int64_t T = points.size(0);
-  check_input(frame_id, "frame_id", at::kLong, 1);
-  check_input(valid, "valid", at::kBool, 1);
+  check_input(frame_id, "frame_id", at::kLong, 1, points.device());
+  check_input(valid, "valid", at::kBool, 1, points.device());
   TORCH_CHECK(frame_id.size(0) == T && valid.size(0) == T,
               "frame_id and valid must have shape (T,) with T = ", T, ", got ",
               frame_id.sizes(), " and ", valid.sizes());
@@ -179,7 +181,7 @@ std::tuple<at::Tensor, at::Tensor> cylinder_bin_cuda(const at::Tensor& points,
               "n_frames, n_theta and n_h must be >= 1, got ", n_frames, ", ", n_theta, ", ",
               n_h);
   if (h_range.has_value()) {
-    check_input(*h_range, "h_range", points.scalar_type(), 2);
+    check_input(*h_range, "h_range", points.scalar_type(), 2, points.device());
     TORCH_CHECK(h_range->size(0) == n_frames && h_range->size(1) == 2,
                 "h_range must have shape (n_frames, 2) = (", n_frames, ", 2), got ",
                 h_range->sizes());

@@ -4,11 +4,13 @@
 #pragma once
 
 #include <ATen/core/Tensor.h>
+#include <c10/cuda/CUDAGuard.h>
 #include <c10/util/BFloat16.h>
 #include <c10/util/Half.h>
 #include <cuda_bf16.h>
 #include <cuda_fp16.h>
 
+#include <atomic>
 #include <cstdint>
 #include <cstdlib>
 #include <cstring>
@@ -294,6 +296,31 @@ void dispatch_tile_dim(int64_t C, Fn&& fn) {
   TORCH_CHECK(false, "tiled attention kernel: unsupported head dim ", C);
 }
 
+// An empty kernel: its attributes tell which code the driver loaded for the current device.
+// A build without sm_80+ code (e.g. TORCH_CUDA_ARCH_LIST="7.5+PTX") JIT-compiles compute_75
+// PTX on an sm_80 card, where mma_16816 is __trap(): the tiled kernels must not run then.
+namespace {
+__global__ void tiled_arch_probe() {}
+}  // namespace
+
+// Whether the code loaded for `device` was compiled for compute capability >= 8.0 (cached).
+inline bool mma_code_loaded(int device) {
+  constexpr int kMaxDevices = 64;
+  static std::atomic<int> cached[kMaxDevices] = {};  // 0 unknown, 1 yes, 2 no
+  if (device < 0 || device >= kMaxDevices) return false;
+  int state = cached[device].load(std::memory_order_relaxed);
+  if (state == 0) {
+    const c10::cuda::CUDAGuard guard(static_cast<c10::DeviceIndex>(device));
+    cudaFuncAttributes attr{};
+    const bool ok = cudaFuncGetAttributes(&attr, tiled_arch_probe) == cudaSuccess &&
+                    attr.ptxVersion >= 80;
+    (void)cudaGetLastError();  // a failed query must not leave a sticky error behind
+    state = ok ? 1 : 2;
+    cached[device].store(state, std::memory_order_relaxed);
+  }
+  return state == 1;
+}
+
 // Whether a tiled kernel built for head dims up to max_dim (see dispatch_tile_dim) handles q
 // (float16/bfloat16, its head dim), this window (<= 31: kMaxRanges), this grid's launch
 // (n_cells + 1 blocks by H) and q's device (compute capability >= 8.0, mma.sync bf16).
@@ -306,7 +333,8 @@ inline bool tiled_supported(const at::Tensor& q, int64_t window, int64_t n_cells
                       (max_dim >= 128 && (C == 96 || C == 128));
   if (!dim_ok || window > 31) return false;
   if (n_cells >= (int64_t{1} << 31) - 1 || q.size(1) > 65535) return false;
-  return at::cuda::getDeviceProperties(q.get_device())->major >= 8;
+  return at::cuda::getDeviceProperties(q.get_device())->major >= 8 &&
+         mma_code_loaded(q.get_device());
 }
 
 // Whether the environment variable `name` is set to `value` (read on every call: the kernel

@@ -65,13 +65,13 @@ std::tuple<at::Tensor, at::Tensor> window_neighbors_cuda(const at::Tensor& cell,
                                                          bool exclude_same_image) {
   using namespace cuda;
   check_input(cell, "cell", at::kLong, 1);
-  check_input(image_id, "image_id", at::kLong, 1);
-  check_input(order, "order", at::kLong, 1);
+  check_input(image_id, "image_id", at::kLong, 1, cell.device());
+  check_input(order, "order", at::kLong, 1, cell.device());
   const int64_t T = cell.size(0);
   TORCH_CHECK(image_id.size(0) == T && order.size(0) == T,
               "image_id and order must have shape (T,) with T = ", T, ", got ",
               image_id.sizes(), " and ", order.sizes());
-  const WindowGeom g = make_geom(n_theta, n_h, window, offsets);
+  const WindowGeom g = make_geom(n_theta, n_h, window, offsets, cell.device());
   const c10::cuda::CUDAGuard guard(cell.device());
   const auto stream = at::cuda::getCurrentCUDAStream();
   const at::Tensor cells = cell.contiguous();

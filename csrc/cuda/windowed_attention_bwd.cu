@@ -186,7 +186,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> windowed_attention_bwd_cuda(
     const at::Tensor& image_id, const at::Tensor& order, const at::Tensor& offsets,
     int64_t n_theta, int64_t n_h, int64_t window, bool exclude_same_image, double scale) {
   using namespace cuda;
-  const WindowGeom g = make_geom(n_theta, n_h, window, offsets);
+  const WindowGeom g = make_geom(n_theta, n_h, window, offsets, q.device());
   check_attention_inputs(q, k, v, cell, image_id, order);
   check_backward_inputs(grad_out, out, lse, q);
   // The tiled tensor-core backward is experimental (not yet run on a GPU): opt-in only.

@@ -138,7 +138,7 @@ std::tuple<at::Tensor, at::Tensor> windowed_attention_fwd_cuda(
     const at::Tensor& image_id, const at::Tensor& order, const at::Tensor& offsets,
     int64_t n_theta, int64_t n_h, int64_t window, bool exclude_same_image, double scale) {
   using namespace cuda;
-  const WindowGeom g = make_geom(n_theta, n_h, window, offsets);
+  const WindowGeom g = make_geom(n_theta, n_h, window, offsets, q.device());
   check_attention_inputs(q, k, v, cell, image_id, order);
   if (use_tiled_fwd(q, window, g.n_cells)) {
     return tile::attention_fwd_tiled(q, k, v, image_id, order, offsets, g, exclude_same_image,

@@ -94,7 +94,9 @@ def cylinder_bin(
     degenerate = span <= DEGENERATE_RANGE
     zero = torch.zeros((), dtype=points.dtype, device=points.device)
     u_cont = torch.where(ok, u_cont, zero)
-    v_cont = torch.where(ok & ~degenerate, v_cont, zero)
+    # A NaN v_cont (an infinite h, or a NaN in a given h_range) lands in row 0, as in the
+    # kernels; converting NaN to int64 would be undefined.
+    v_cont = torch.where(ok & ~degenerate & ~torch.isnan(v_cont), v_cont, zero)
     u = torch.remainder(torch.floor(u_cont).to(torch.int64), n_theta)
     v = torch.floor(v_cont).clamp(0, n_h - 1).to(torch.int64)
     cell = (frame_id * n_h + v) * n_theta + u

@@ -100,8 +100,13 @@ def _kernels() -> SimpleNamespace:
         span = h_range[f, 1] - h_min
         v = wp.int64(0)
         if span > type(span)(1.0e-12):
-            v = wp.int64(wp.floor((h - h_min) / span * type(span)(n_h)))
-            v = wp.clamp(v, wp.int64(0), wp.int64(n_h - 1))
+            # Clamp in floating point before the integer conversion: a token far outside a
+            # given h_range would overflow it, and a NaN (infinite h) lands in row 0.
+            fv = wp.floor((h - h_min) / span * type(span)(n_h))
+            if fv >= type(span)(n_h - 1):
+                v = wp.int64(n_h - 1)
+            elif fv > type(span)(0.0):
+                v = wp.int64(fv)
         cell[t] = (f * wp.int64(n_h) + v) * wp.int64(n_theta) + u
 
     kernels = SimpleNamespace(frame_h_range={}, cells={})
