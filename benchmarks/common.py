@@ -380,10 +380,13 @@ class Timing:
 def time_callable(
     fn: Callable[[], Any], device: torch.device, *, repeats: int, warmup: int,
     max_total_s: float | None = None, first_call: float | None = None,
+    min_total_s: float = 0.0, max_repeats: int = 200,
 ) -> Timing:
     """Median-able timings of ``fn``: ``warmup`` untimed calls (after the second, the rest are
     dropped once a call takes over a second: by then compilation and caches are settled),
-    then up to ``repeats`` timed ones (fewer when they would exceed ``max_total_s``, at least
+    then ``repeats`` timed ones, more (up to ``max_repeats``) where ``repeats`` calls would
+    take less than ``min_total_s`` (like ``timeit``'s autorange: a fast call gets enough
+    samples for a stable median), fewer where they would exceed ``max_total_s`` (at least
     one). ``first_call``: the time of a call the caller already made (then ``warmup`` may be
     0). CUDA: CUDA events around each call, read after one final synchronisation; CPU:
     perf_counter."""
@@ -395,6 +398,8 @@ def time_callable(
         first_call = per_call if first_call is None else first_call
     if first_call is None or per_call is None:
         raise ValueError("time_callable: warmup must be >= 1 when first_call is not given")
+    if min_total_s > 0:
+        repeats = max(repeats, min(max_repeats, math.ceil(min_total_s / max(per_call, 1e-9))))
     if max_total_s is not None:
         repeats = max(1, min(repeats, int(max_total_s / max(per_call, 1e-9))))
     if device.type == "cuda":

@@ -62,6 +62,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--max-row-s", type=float, default=None,
                    help="fewer timed calls where they would take longer than this in all "
                         "(default: 30 CUDA, 20 CPU)")
+    p.add_argument("--min-time-s", type=float, default=None,
+                   help="more timed calls (up to 200) where --repeats of them would take less "
+                        "than this in all (default: 0.1 CUDA, 0.25 CPU)")
     p.add_argument("--budget-s", type=float, default=None,
                    help="start no new row after this many seconds (the rest are written as "
                         "skipped), so a time-limited run still writes its results")
@@ -109,6 +112,8 @@ def resolve_settings(args: argparse.Namespace) -> dict[str, Any]:
         "warmup": warmup,
         "max_call_s": args.max_call_s or (60.0 if on_cuda else 10.0),
         "max_row_s": args.max_row_s or (30.0 if on_cuda else 20.0),
+        "min_time_s": (args.min_time_s if args.min_time_s is not None
+                       else (0.1 if on_cuda else 0.25)),
         "methods": [m.strip() for m in args.methods.split(",")] if args.methods else None,
         "budget_s": args.budget_s,
     }
@@ -244,7 +249,8 @@ class Runner:
                                           f"--max-call-s {self.s['max_call_s']:g})"
                                ) | {"est_bytes": need}
         fn = cm.run_pass(method, inp, pass_, state)
-        kwargs = {"repeats": self.s["repeats"], "max_total_s": self.s["max_row_s"]}
+        kwargs = {"repeats": self.s["repeats"], "max_total_s": self.s["max_row_s"],
+                  "min_total_s": self.s["min_time_s"]}
         try:
             if self.device.type == "cuda":
                 # warm-up first: compilation and autotuning must not count as peak memory
@@ -481,7 +487,8 @@ def render_markdown(result: dict[str, Any], plots: dict[str, str]) -> str:
         f"- date: {meta.get('date')}; command: `{meta.get('command')}`",
         f"- torch {meta.get('torch')}, CUDA {meta.get('cuda')}, dtype {meta.get('dtype')}, "
         f"H = {meta.get('heads')}, C = {meta.get('head_dim')}, repeats {meta.get('repeats')} "
-        f"(median), warm-up {meta.get('warmup')}",
+        f"(median; more, up to 200, where they take under {meta.get('min_time_s', 0):g} s in all), "
+        f"warm-up {meta.get('warmup')}",
         f"- measured copy bandwidth {meta.get('copy_bandwidth_Bps', 0) / 1e9:.1f} GB/s, matmul "
         f"{meta.get('matmul_flops', 0) / 1e12:.2f} TFLOP/s ({meta.get('matmul_desc')})",
         "- backends: " + ", ".join(f"{k}: {'available' if v is None else v}"
@@ -666,6 +673,7 @@ def run_report(args: argparse.Namespace) -> dict[str, Any]:
         "warmup": settings["warmup"],
         "max_call_s": settings["max_call_s"],
         "max_row_s": settings["max_row_s"],
+        "min_time_s": settings["min_time_s"],
         "heads": cm.HEADS,
         "head_dim": cm.HEAD_DIM,
         "seed": args.seed,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 
 import pytest
 import torch
@@ -70,3 +71,25 @@ def test_report_budget_skips_the_remaining_rows_and_still_writes(tmp_path):
     rows = json.loads(path.read_text())["rows"]
     assert rows and all(r["status"] == "skipped" for r in rows)
     assert all("--budget-s" in r["reason"] for r in rows)
+
+
+def test_time_callable_gives_fast_calls_more_repeats_within_the_caps():
+    cpu = torch.device("cpu")
+    calls = []
+
+    def fn() -> None:
+        calls.append(None)
+        end = time.perf_counter() + 1e-3
+        while time.perf_counter() < end:
+            pass
+
+    plain = common.time_callable(fn, cpu, repeats=3, warmup=1)
+    assert len(plain.times) == 3
+    ranged = common.time_callable(fn, cpu, repeats=3, warmup=1, min_total_s=0.02)
+    assert 10 <= len(ranged.times) <= 20  # about 0.02 s / 1 ms calls
+    capped = common.time_callable(fn, cpu, repeats=3, warmup=1, min_total_s=1.0, max_repeats=7)
+    assert len(capped.times) == 7
+    limited = common.time_callable(fn, cpu, repeats=3, warmup=1, min_total_s=1.0,
+                                   max_total_s=0.005)
+    assert 1 <= len(limited.times) <= 5
+    assert len(calls) == (1 + 3) + (1 + len(ranged.times)) + (1 + 7) + (1 + len(limited.times))
