@@ -53,9 +53,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results",
                    help="output directory (default: benchmarks/results)")
     p.add_argument("--repeats", type=int, default=None,
-                   help="timed calls per row, median reported (default: 10 CUDA, 2 CPU)")
+                   help="timed calls per row, median reported (default: 10 CUDA, 5 CPU)")
     p.add_argument("--warmup", type=int, default=None,
-                   help="untimed calls first, at least 1 (default: 3 CUDA, 1 CPU)")
+                   help="untimed calls first, at least 1 (default: 3 CUDA, 2 CPU)")
     p.add_argument("--max-call-s", type=float, default=None,
                    help="skip a row whose extrapolated time per call exceeds this "
                         "(default: 60 CUDA, 10 CPU)")
