@@ -93,9 +93,14 @@ def _kernels() -> SimpleNamespace:
             return
         f = frame_id[t]
         theta = wp.atan2(points[t, 1], points[t, 0])
-        u = wp.int64(wp.floor((theta + pi) * cells_per_radian)) % wp.int64(n_theta)
-        # atan2(-0, -x) = -pi gives u = 0; theta = pi gives n_theta, which the mod maps to 0.
-        u = (u + wp.int64(n_theta)) % wp.int64(n_theta)
+        # (theta + pi) * cells_per_radian lies in [0, n_theta] up to rounding: there the
+        # floor-mod is a conditional subtraction (theta = pi gives n_theta, mapped to 0;
+        # atan2(-0, -x) = -pi gives 0), without two 64-bit divisions per token.
+        u = wp.int64(wp.floor((theta + pi) * cells_per_radian))
+        if u >= wp.int64(n_theta):
+            u = u - wp.int64(n_theta)
+        if u < wp.int64(0) or u >= wp.int64(n_theta):
+            u = (u % wp.int64(n_theta) + wp.int64(n_theta)) % wp.int64(n_theta)
         h_min = h_range[f, 0]
         span = h_range[f, 1] - h_min
         v = wp.int64(0)
@@ -162,6 +167,8 @@ def cylinder_bin(
     cells_per_radian = n_theta / (
         2.0 * math.pi
     )  # in double, then rounded once to the points' dtype
+    # One thread: on 2 cores, waking a second one for 5,760 tokens cost more than it saved
+    # (paper rig: 264 us split over torch's two OpenMP threads, 169 us on one).
     _runtime.launch(
         kernels.cells[points.dtype],
         n_tokens,
