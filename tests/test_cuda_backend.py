@@ -629,6 +629,7 @@ def test_tiled_forward_is_what_auto_picks_for_large_windows(monkeypatch):
     grid = _dense_grid(2500, 24, 4, 5, n_images=4, seed=5)
     q, k, v = _qkv(grid.n_tokens, 4, 48, torch.bfloat16, 9)
     go = torch.randn_like(q)
+    monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_BWD", "warp")
     monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_FWD", "warp")
     warp = _fwd_bwd(q, k, v, grid, go, "cuda")
     monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_FWD", "tiled")
@@ -711,11 +712,12 @@ def test_tiled_backward_matches_reference_on_rigs(rig_grid, dtype):
     )
 
 
-def test_tiled_backward_opt_in_through_the_public_op(monkeypatch):
+def test_tiled_backward_forced_through_the_public_op(monkeypatch):
     _tiled_bwd_or_skip()
     grid = _dense_grid(2000, 20, 4, 5, n_images=4, seed=21)
     q, k, v = _qkv(grid.n_tokens, 4, 32, torch.bfloat16, 23)
     go = torch.randn_like(q)
+    monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_BWD", "warp")
     warp = _fwd_bwd(q, k, v, grid, go, "cuda")
     monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_BWD", "tiled")
     tiled = _fwd_bwd(q, k, v, grid, go, "cuda")
@@ -724,3 +726,21 @@ def test_tiled_backward_opt_in_through_the_public_op(monkeypatch):
     for name, t, w, r in zip(("dq", "dk", "dv"), tiled[2:], warp[2:], ref[2:], strict=True):
         et, ew = rel_err(t, r), rel_err(w, r)
         assert et <= 2e-2 and et <= 2 * ew + 1e-3, f"{name}: tiled {et:.2e} vs warp {ew:.2e}"
+
+
+def test_auto_backward_is_tiled_for_large_windows_only(monkeypatch):
+    """Unset, the backward takes the tiled kernel where the forward does (many keys per
+    window) and the warp kernel elsewhere: bit for bit the forced kernel's gradients."""
+    _tiled_bwd_or_skip()
+    large = _dense_grid(2000, 20, 4, 5, n_images=4, seed=31)  # 625 expected keys per window
+    points, image_id, _ = _rig_tokens("paper", 1)
+    small = cdo.build_grid(points.cuda(), image_id.cuda(), backend="cuda")  # about 3
+    for grid, expected in ((large, "tiled"), (small, "warp")):
+        q, k, v = _qkv(grid.n_tokens, 2, 32, torch.bfloat16, 37)
+        go = torch.randn_like(q)
+        monkeypatch.delenv("CROSSDEPTH_OPS_CUDA_BWD", raising=False)
+        auto = _fwd_bwd(q, k, v, grid, go, "cuda")
+        monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_BWD", expected)
+        forced = _fwd_bwd(q, k, v, grid, go, "cuda")
+        for a, f in zip(auto[2:], forced[2:], strict=True):
+            assert torch.equal(a, f), expected

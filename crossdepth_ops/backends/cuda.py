@@ -116,7 +116,8 @@ def windowed_attention_fwd(
 
     Large windows (``T * window**2 >= 128 * n_cells``) with bf16/fp16 inputs run the tiled
     tensor-core kernel (windowed_attention_fwd_tiled.cu); ``CROSSDEPTH_OPS_CUDA_FWD=warp|tiled``
-    forces one. The tiled backward is opt-in: ``CROSSDEPTH_OPS_CUDA_BWD=tiled``.
+    forces one. The backward picks its tiled kernel by the same rule (bf16/fp16, C <= 64);
+    ``CROSSDEPTH_OPS_CUDA_BWD=warp|tiled`` forces one.
 
     Args:
         q, k, v: (T, H, C) float64/float32/float16/bfloat16, C <= 256.

@@ -337,6 +337,18 @@ inline bool tiled_supported(const at::Tensor& q, int64_t window, int64_t n_cells
          mma_code_loaded(q.get_device());
 }
 
+// The tiled kernels pay off once a window holds many keys: a 16-query tile and 64-key chunks
+// are mostly padding for small windows. Expected keys per window = T * window^2 / n_cells
+// (all cells, empty ones included). Measured on an H200 (bf16, H = 8, C = 48,
+// benchmarks/results/timing_cuda_nvidia-h200_2026-12-15.json): at 50 expected keys (4x) the
+// tiled forward took 4.34 ms against 4.04 ms, the tiled backward 14.9 against 6.7 ms; at 567
+// (1M) 43 against 468 ms and 158 against 783 ms.
+constexpr int64_t kTiledMinWindowKeys = 128;
+
+inline bool large_windows(const at::Tensor& q, int64_t window, int64_t n_cells) {
+  return q.size(0) * window * window >= kTiledMinWindowKeys * n_cells;
+}
+
 // Whether the environment variable `name` is set to `value` (read on every call: the kernel
 // choice variables CROSSDEPTH_OPS_CUDA_FWD / _BWD may change between calls).
 inline bool env_is(const char* name, const char* value) {

@@ -117,18 +117,13 @@ void launch_fwd(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
 
 }  // namespace
 
-// The tiled tensor-core kernel pays off once a window holds many keys: a 16-query tile and
-// 64-key chunks are mostly padding for the small windows of the paper and 2x configs.
-// Expected keys per window = T * window^2 / n_cells (all cells, empty ones included).
-constexpr int64_t kTiledMinWindowKeys = 128;
-
 // CROSSDEPTH_OPS_CUDA_FWD=warp|tiled forces a kernel (benchmarks, tests); unset or "auto"
-// chooses by kTiledMinWindowKeys. "tiled" where it is not supported uses the warp kernel.
+// chooses by tile::large_windows. "tiled" where it is not supported uses the warp kernel.
 bool use_tiled_fwd(const at::Tensor& q, int64_t window, int64_t n_cells) {
   if (tile::env_is("CROSSDEPTH_OPS_CUDA_FWD", "warp")) return false;
   if (!tile::tiled_supported(q, window, n_cells, tile::kFwdMaxDim)) return false;
   return tile::env_is("CROSSDEPTH_OPS_CUDA_FWD", "tiled") ||
-         q.size(0) * window * window >= kTiledMinWindowKeys * n_cells;
+         tile::large_windows(q, window, n_cells);
 }
 
 }  // namespace cuda
