@@ -130,8 +130,10 @@ def check_cell(cell: object, n_cells: int) -> Tensor:
 
 
 def check_qkv(q: object, k: object, v: object, n_tokens: int, device: torch.device,
-              dtypes: tuple[torch.dtype, ...], backend: str) -> None:
-    """q, k, v: (T, H, C), one shape, one dtype among ``dtypes``, on the grid's device."""
+              dtypes: tuple[torch.dtype, ...], backend: str,
+              max_head_dim: int | None = None) -> None:
+    """q, k, v: (T, H, C), one shape, one dtype among ``dtypes``, C <= ``max_head_dim`` (None:
+    any), on the grid's device."""
     for name, t in (("q", q), ("k", k), ("v", v)):
         t = check_tensor(name, t)
         if t.dim() != 3:
@@ -151,3 +153,8 @@ def check_qkv(q: object, k: object, v: object, n_tokens: int, device: torch.devi
         raise TypeError(f"q, k, v: expected one dtype, got {q.dtype}, {k.dtype}, {v.dtype}")
     if q.dtype not in dtypes:
         raise TypeError(f"q: the {backend!r} backend supports dtypes {dtypes}, got {q.dtype}")
+    if max_head_dim is not None and q.shape[-1] > max_head_dim:
+        raise ValueError(
+            f"q: the {backend!r} backend supports head dims C <= {max_head_dim}, "
+            f"got C = {q.shape[-1]} (backend='torch' has no limit)"
+        )

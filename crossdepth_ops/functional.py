@@ -258,13 +258,10 @@ def windowed_attention(
     """
     grid = _check_grid(grid)
     name = resolve_backend(backend, grid.device)
-    checks.check_qkv(q, k, v, grid.n_tokens, grid.device, ATTENTION_DTYPES[name], name)
-    max_dim = ATTENTION_MAX_HEAD_DIM[name]
-    if max_dim is not None and q.shape[-1] > max_dim:
-        raise ValueError(
-            f"q: the {name!r} backend supports head dims C <= {max_dim}, got C = {q.shape[-1]} "
-            "(backend='torch' has no limit)"
-        )
+    checks.check_qkv(
+        q, k, v, grid.n_tokens, grid.device, ATTENTION_DTYPES[name], name,
+        ATTENTION_MAX_HEAD_DIM[name],
+    )
     if scale is None:
         scale = q.shape[-1] ** -0.5
     elif isinstance(scale, bool) or not isinstance(scale, (int, float)) or not math.isfinite(scale):

@@ -622,6 +622,14 @@ def test_tiled_forward_dense_cells(n, n_theta, n_h, window, dim, heads):
     _check_tiled(op, no_excl, heads, dim, torch.bfloat16, n + 1)
 
 
+def _assert_tiled_like_warp(names, tiled, warp, ref) -> None:
+    """Each tiled result within 2e-2 of the reference and within twice the warp kernel's error
+    (+1e-3)."""
+    for name, t, w, r in zip(names, tiled, warp, ref, strict=True):
+        et, ew = rel_err(t, r), rel_err(w, r)
+        assert et <= 2e-2 and et <= 2 * ew + 1e-3, f"{name}: tiled {et:.2e} vs warp {ew:.2e}"
+
+
 def test_tiled_forward_is_what_auto_picks_for_large_windows(monkeypatch):
     """Forced through the public op (CROSSDEPTH_OPS_CUDA_FWD=tiled), fwd + bwd match the warp
     kernel's within the low-precision tolerance."""
@@ -635,15 +643,12 @@ def test_tiled_forward_is_what_auto_picks_for_large_windows(monkeypatch):
     monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_FWD", "tiled")
     tiled = _fwd_bwd(q, k, v, grid, go, "cuda")
     ref = _reference_fwd_bwd(q, k, v, grid, go)
-    for name, t, w, r in zip(
+    _assert_tiled_like_warp(
         ("out", "dq", "dk", "dv"),
         (tiled[0], *tiled[2:]),
         (warp[0], *warp[2:]),
         (ref[0], *ref[2:]),
-        strict=True,
-    ):
-        et, ew = rel_err(t, r), rel_err(w, r)
-        assert et <= 2e-2 and et <= 2 * ew + 1e-3, f"{name}: tiled {et:.2e} vs warp {ew:.2e}"
+    )
 
 
 # ---------------------------------------------------------------------------------------
@@ -723,9 +728,7 @@ def test_tiled_backward_forced_through_the_public_op(monkeypatch):
     tiled = _fwd_bwd(q, k, v, grid, go, "cuda")
     ref = _reference_fwd_bwd(q, k, v, grid, go)
     assert torch.equal(tiled[0], warp[0])  # the forward is untouched
-    for name, t, w, r in zip(("dq", "dk", "dv"), tiled[2:], warp[2:], ref[2:], strict=True):
-        et, ew = rel_err(t, r), rel_err(w, r)
-        assert et <= 2e-2 and et <= 2 * ew + 1e-3, f"{name}: tiled {et:.2e} vs warp {ew:.2e}"
+    _assert_tiled_like_warp(("dq", "dk", "dv"), tiled[2:], warp[2:], ref[2:])
 
 
 def test_auto_backward_is_tiled_for_large_windows_only(monkeypatch):

@@ -356,6 +356,26 @@ inline bool env_is(const char* name, const char* value) {
   return env != nullptr && std::strcmp(env, value) == 0;
 }
 
+// The kernel choice of the auto entries: `env` (CROSSDEPTH_OPS_CUDA_FWD or _BWD) = "warp" or
+// "tiled" forces one ("tiled" where it is not supported keeps the warp kernel); unset or
+// "auto" takes the tiled kernel for large windows.
+inline bool use_tiled(const char* env, const at::Tensor& q, int64_t window, int64_t n_cells,
+                      int64_t max_dim) {
+  if (env_is(env, "warp") || !tiled_supported(q, window, n_cells, max_dim)) return false;
+  return env_is(env, "tiled") || large_windows(q, window, n_cells);
+}
+
+// The raw tiled ops' error where tiled_supported says no.
+inline void check_tiled_supported(const char* op, const at::Tensor& q, int64_t window,
+                                  int64_t n_cells, int64_t max_dim) {
+  TORCH_CHECK(tiled_supported(q, window, n_cells, max_dim), op,
+              ": needs float16/bfloat16 q, k, v, C in {16, 32, 48, 64",
+              max_dim >= 128 ? ", 96, 128" : "",
+              "}, window <= 31, fewer than 2^31 - 1 cells, at most 65535 heads and sm_80+ code "
+              "on a GPU of compute capability >= 8.0; got dtype ",
+              q.scalar_type(), ", C = ", q.size(2), ", window = ", window);
+}
+
 // A 16-byte aligned contiguous copy (the kernels read rows as 16-byte vectors).
 inline at::Tensor aligned_contiguous(const at::Tensor& t) {
   at::Tensor c = t.contiguous();

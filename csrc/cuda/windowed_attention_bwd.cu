@@ -189,14 +189,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> windowed_attention_bwd_cuda(
   const WindowGeom g = make_geom(n_theta, n_h, window, offsets, q.device());
   check_attention_inputs(q, k, v, cell, image_id, order);
   check_backward_inputs(grad_out, out, lse, q);
-  // CROSSDEPTH_OPS_CUDA_BWD=warp|tiled forces a kernel; unset or "auto" takes the tiled
-  // tensor-core backward for large windows (tile::large_windows), as the forward does.
-  const bool tiled =
-      !tile::env_is("CROSSDEPTH_OPS_CUDA_BWD", "warp") &&
-      tile::tiled_supported(q, window, g.n_cells, tile::kBwdMaxDim) &&
-      (tile::env_is("CROSSDEPTH_OPS_CUDA_BWD", "tiled") ||
-       tile::large_windows(q, window, g.n_cells));
-  if (tiled) {
+  if (tile::use_tiled("CROSSDEPTH_OPS_CUDA_BWD", q, window, g.n_cells, tile::kBwdMaxDim)) {
     return tile::attention_bwd_tiled(grad_out, q, k, v, out, lse, image_id, order, offsets, g,
                                      exclude_same_image, scale);
   }

@@ -223,11 +223,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> windowed_attention_bwd_tiled_cuda
   const WindowGeom g = make_geom(n_theta, n_h, window, offsets, q.device());
   check_attention_inputs(q, k, v, cell, image_id, order);
   check_backward_inputs(grad_out, out, lse, q);
-  TORCH_CHECK(tile::tiled_supported(q, window, g.n_cells, tile::kBwdMaxDim),
-              "windowed_attention_bwd_tiled: needs float16/bfloat16 q, k, v, C in {16, 32, 48, "
-              "64}, window <= 31, fewer than 2^31 - 1 cells, at most 65535 heads and a GPU of "
-              "compute capability >= 8.0; got dtype ",
-              q.scalar_type(), ", C = ", q.size(2), ", window = ", window);
+  tile::check_tiled_supported("windowed_attention_bwd_tiled", q, window, g.n_cells,
+                              tile::kBwdMaxDim);
   return tile::attention_bwd_tiled(grad_out, q, k, v, out, lse, image_id, order, offsets, g,
                                    exclude_same_image, scale);
 }

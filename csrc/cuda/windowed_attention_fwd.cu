@@ -117,15 +117,6 @@ void launch_fwd(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
 
 }  // namespace
 
-// CROSSDEPTH_OPS_CUDA_FWD=warp|tiled forces a kernel (benchmarks, tests); unset or "auto"
-// chooses by tile::large_windows. "tiled" where it is not supported uses the warp kernel.
-bool use_tiled_fwd(const at::Tensor& q, int64_t window, int64_t n_cells) {
-  if (tile::env_is("CROSSDEPTH_OPS_CUDA_FWD", "warp")) return false;
-  if (!tile::tiled_supported(q, window, n_cells, tile::kFwdMaxDim)) return false;
-  return tile::env_is("CROSSDEPTH_OPS_CUDA_FWD", "tiled") ||
-         tile::large_windows(q, window, n_cells);
-}
-
 }  // namespace cuda
 
 std::tuple<at::Tensor, at::Tensor> windowed_attention_fwd_cuda(
@@ -135,7 +126,7 @@ std::tuple<at::Tensor, at::Tensor> windowed_attention_fwd_cuda(
   using namespace cuda;
   const WindowGeom g = make_geom(n_theta, n_h, window, offsets, q.device());
   check_attention_inputs(q, k, v, cell, image_id, order);
-  if (use_tiled_fwd(q, window, g.n_cells)) {
+  if (tile::use_tiled("CROSSDEPTH_OPS_CUDA_FWD", q, window, g.n_cells, tile::kFwdMaxDim)) {
     return tile::attention_fwd_tiled(q, k, v, image_id, order, offsets, g, exclude_same_image,
                                      scale);
   }
