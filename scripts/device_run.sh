@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # One script for the GPU machine: build the extension (sm_90), run the GPU tests, the
 # sanitizers and the benchmark report, and leave everything under $OUT.
-#   bash scripts/device_run.sh [build] [test] [sanitize] [timing] [bench] [model]   (default: all)
+#   bash scripts/device_run.sh [build] [test] [sanitize] [timing] [profile] [bench] [model]
+#   (default: all but profile; profile = per-kernel times via torch.profiler, then ncu on the
+#   attention kernels, NCU_KERNELS a regex of kernel names)
 #   TESTS  the test paths to run on the GPU (default tests/test_cuda_backend.py)
 #   BENCH_ARGS  extra arguments of benchmarks.report (e.g. --configs paper,4x)
 #   T_BUILD, T_TEST, T_SANITIZE, T_TIMING, T_BENCH, T_MODEL  per-stage time limits [s]
@@ -55,6 +57,22 @@ if has timing; then
     OUT=$LOG timeout "${T_TIMING:-120}" $PY benchmarks/cuda_timing.py > "$LOG/timing.log" 2>&1
     summary "timing rc=$?"
     tail -5 "$LOG/timing.log"
+    pack
+fi
+if has profile; then
+    timeout "${T_PROFILE:-120}" $PY scripts/profile_cuda.py --out "$LOG" > "$LOG/profile.log" 2>&1
+    summary "profile rc=$?"
+    grep -E "^== |attention|radix|Onesweep|kernel" "$LOG/profile.log" | cut -c1-200 | head -60
+    if command -v ncu > /dev/null; then
+        for cfg in paper 1M; do
+            timeout "${T_NCU:-90}" ncu --kernel-name "regex:${NCU_KERNELS:-attention_(fwd|bwd)}" \
+                --launch-skip 2 --launch-count 2 --section SpeedOfLight --section Occupancy \
+                --section LaunchStats --section WarpStateStats --section MemoryWorkloadAnalysis \
+                --section SchedulerStats $PY scripts/profile_cuda.py --configs $cfg --plain 3 \
+                > "$LOG/ncu_$cfg.log" 2>&1
+            summary "ncu $cfg rc=$?"
+        done
+    fi
     pack
 fi
 if has bench; then
