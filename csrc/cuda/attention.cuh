@@ -14,20 +14,43 @@ namespace cuda {
 // Lanes hold up to 8 channels each: C <= 8 * 32.
 constexpr int64_t kMaxHeadDim = 8 * kWarpSize;
 
-// Calls fn(std::integral_constant<int, E>) with E, the channels per lane, the smallest of
-// 1, 2, 4, 8 with 32 * E >= C.
-template <typename Fn>
-void dispatch_head_dim(int64_t C, Fn&& fn) {
-  if (C <= kWarpSize) {
-    fn(std::integral_constant<int, 1>{});
-  } else if (C <= 2 * kWarpSize) {
-    fn(std::integral_constant<int, 2>{});
-  } else if (C <= 4 * kWarpSize) {
-    fn(std::integral_constant<int, 4>{});
+// Lane groups of the warp-level attention kernels: L lanes per (token, head), each holding
+// at most E channels. Calls fn(std::integral_constant<int, L>, std::integral_constant<int, E>)
+// with L the smallest power of two with L * kE >= C (at most 32) and E = kE, or, where even
+// 32 lanes of kE channels are too few (C > 32 * kE), L = 32 and E = 8.
+template <int kE, typename Fn>
+void dispatch_lanes(int64_t C, Fn&& fn) {
+  using std::integral_constant;
+  if (C <= kE) {
+    fn(integral_constant<int, 1>{}, integral_constant<int, kE>{});
+  } else if (C <= 2 * kE) {
+    fn(integral_constant<int, 2>{}, integral_constant<int, kE>{});
+  } else if (C <= 4 * kE) {
+    fn(integral_constant<int, 4>{}, integral_constant<int, kE>{});
+  } else if (C <= 8 * kE) {
+    fn(integral_constant<int, 8>{}, integral_constant<int, kE>{});
+  } else if (C <= 16 * kE) {
+    fn(integral_constant<int, 16>{}, integral_constant<int, kE>{});
+  } else if (C <= 32 * kE) {
+    fn(integral_constant<int, 32>{}, integral_constant<int, kE>{});
   } else {
-    fn(std::integral_constant<int, 8>{});
+    fn(integral_constant<int, 32>{}, integral_constant<int, 8>{});
   }
 }
+
+// Channels per lane at most: the forward and D hold two arrays of them per lane, the
+// backward seven, so it takes fewer; float64 halves them (two registers per value).
+template <typename scalar_t>
+constexpr int fwd_lane_channels() {
+  return sizeof(scalar_t) == 8 ? 4 : 8;
+}
+constexpr int kBwdLaneChannels = 4;
+
+// Threads per block of the warp-level attention kernels, and the blocks per SM their
+// register budget is set for (2: up to 128 registers; without it ptxas capped them at 64-80
+// and spilled, sm_90, nvcc 13.0).
+constexpr int kAttnThreads = 256;
+constexpr int kAttnMinBlocks = 2;
 
 // Second line of validation of the attention inputs (the Python boundary checks first).
 inline void check_attention_inputs(const at::Tensor& q, const at::Tensor& k,

@@ -153,5 +153,105 @@ __device__ __forceinline__ void for_each_candidate(int64_t cell, int64_t img,
   });
 }
 
+// A group of L consecutive lanes of a warp (L a power of two, 1..32) that serves one item
+// (a (token, head) pair of the attention kernels). Lane `sub` of the group holds channels
+// sub, sub + L, sub + 2L, ... Shuffles name only the group's lanes, so the groups of a warp
+// may diverge (different tokens walk different windows); within a group every lane follows
+// the same control flow.
+template <int L>
+struct LaneGroup {
+  static_assert(L >= 1 && L <= kWarpSize && (L & (L - 1)) == 0, "L: a power of two <= 32");
+  unsigned mask;  // the group's lanes within the warp
+  int sub;        // lane index within the group
+  int base;       // the group's first lane within the warp
+
+  __device__ __forceinline__ LaneGroup() {
+    const int lane = static_cast<int>(threadIdx.x % kWarpSize);
+    sub = lane % L;
+    base = lane - sub;
+    mask = L == kWarpSize ? 0xffffffffu : (((1u << (L % kWarpSize)) - 1u) << base);
+  }
+  // Sum over the group's lanes; every lane gets the total. Fixed butterfly order, so the
+  // result is bit-identical run to run.
+  template <typename T>
+  __device__ __forceinline__ T sum(T x) const {
+#pragma unroll
+    for (int m = L / 2; m > 0; m >>= 1) x += __shfl_xor_sync(mask, x, m, L);
+    return x;
+  }
+  // Lane j's x, on every lane of the group.
+  template <typename T>
+  __device__ __forceinline__ T bcast(T x, int j) const {
+    return L == 1 ? x : __shfl_sync(mask, x, j, L);
+  }
+  // Bit j set where lane j of the group has pred.
+  __device__ __forceinline__ unsigned ballot(bool pred) const {
+    if (L == 1) return pred ? 1u : 0u;
+    const unsigned all = __ballot_sync(mask, pred);
+    return L == kWarpSize ? all : (all >> base) & ((1u << (L % kWarpSize)) - 1u);
+  }
+};
+
+// for_each_candidate for a lane group: calls fn(s) on every lane of the group for every
+// candidate s of the query (cell `cell` on the grid, camera `img`), in canonical order, with
+// the same s on all lanes. The loads are spread over the group, so the chain of dependent
+// memory reads per candidate shrinks: lane j reads the bounds of window range j (up to two
+// ranges per row, SPEC's row order), and then, range by range, sorted positions p + j and
+// their image ids, L at a time; the surviving candidates are taken from a ballot in
+// ascending p. Visits exactly for_each_candidate's candidates in its order.
+template <int L, typename Fn>
+__device__ __forceinline__ void group_for_each_candidate(
+    const LaneGroup<L>& grp, int64_t cell, int64_t img, bool exclude_same_image,
+    const WindowGeom& g, const int64_t* __restrict__ order, const int64_t* __restrict__ offsets,
+    const int64_t* __restrict__ image_id, Fn&& fn) {
+  const int64_t plane = g.n_h * g.n_theta;
+  const int64_t f = cell / plane;
+  const int64_t v = (cell / g.n_theta) % g.n_h;
+  const int64_t u = cell % g.n_theta;
+  const int64_t d_hi = g.r < g.n_theta - g.r - 1 ? g.r : g.n_theta - g.r - 1;
+  const int64_t len = d_hi + g.r + 1;  // cells per row, 1 <= len <= n_theta
+  int64_t a = (u - g.r) % g.n_theta;   // first cell of the row, floor-mod
+  if (a < 0) a += g.n_theta;
+  const int64_t v_lo = v - g.r < 0 ? 0 : v - g.r;
+  const int64_t v_hi = v + g.r > g.n_h - 1 ? g.n_h - 1 : v + g.r;
+  const int64_t n_slots = 2 * (v_hi - v_lo + 1);  // slot 2i + part: row v_lo + i, part 0/1
+  const bool wraps = a + len > g.n_theta;
+  for (int64_t s0 = 0; s0 < n_slots; s0 += L) {
+    // Lane j: the bounds of slot s0 + j (empty where it does not exist).
+    int64_t my_begin = 0, my_end = 0;
+    const int64_t slot = s0 + grp.sub;
+    if (slot < n_slots) {
+      const int64_t row = (f * g.n_h + v_lo + slot / 2) * g.n_theta;
+      if (slot % 2 == 0) {
+        my_begin = offsets[row + a];
+        my_end = offsets[row + (wraps ? g.n_theta : a + len)];
+      } else if (wraps) {
+        my_begin = offsets[row];
+        my_end = offsets[row + a + len - g.n_theta];
+      }
+    }
+    const int n_here = static_cast<int>(n_slots - s0 < L ? n_slots - s0 : L);
+    for (int j = 0; j < n_here; ++j) {
+      const int64_t begin = grp.bcast(my_begin, j);
+      const int64_t end = grp.bcast(my_end, j);
+      for (int64_t p0 = begin; p0 < end; p0 += L) {
+        const int64_t p = p0 + grp.sub;
+        int64_t s = 0;
+        bool keep = false;
+        if (p < end) {
+          s = order[p];
+          keep = !(exclude_same_image && image_id[s] == img);
+        }
+        unsigned bits = grp.ballot(keep);
+        while (bits != 0u) {
+          const int b = __ffs(static_cast<int>(bits)) - 1;
+          bits &= bits - 1u;
+          fn(grp.bcast(s, b));
+        }
+      }
+    }
+  }
+}
+
 }  // namespace cuda
 }  // namespace crossdepth_ops

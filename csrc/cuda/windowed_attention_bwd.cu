@@ -16,8 +16,9 @@
 // The candidate relation is symmetric (SPEC.md section 3), so token x gets all three of its
 // gradients from ONE walk over its own window (for_each_candidate, the forward's traversal):
 // for each candidate y, x is the query of the pair (x, y) for dq_x and the key of the pair
-// (y, x) for dk_x and dv_x. One warp per (token, head) writes its three rows and nothing
-// else: no atomics, a fixed summation order, bit-identical results run to run.
+// (y, x) for dk_x and dv_x. One group of L lanes per (token, head) (attention.cuh
+// dispatch_lanes, group_for_each_candidate as in the forward) writes its three rows and
+// nothing else: no atomics, a fixed summation order, bit-identical results run to run.
 // Two launches: D, then the gradients.
 #include <ATen/ATen.h>
 #include <ATen/Dispatch.h>
@@ -32,30 +33,28 @@ namespace crossdepth_ops {
 namespace cuda {
 namespace {
 
-constexpr int kWarpsPerBlock = 8;
-
-// D[t, h] = <dO[t, h], O[t, h]> in the accumulation type, one warp per (token, head).
-template <typename scalar_t, int E>
-__global__ void __launch_bounds__(kWarpsPerBlock* kWarpSize)
+// D[t, h] = <dO[t, h], O[t, h]> in the accumulation type, L lanes per (token, head).
+template <typename scalar_t, int L, int E>
+__global__ void __launch_bounds__(kAttnThreads)
     attention_delta_kernel(const scalar_t* __restrict__ grad_out,
                            const scalar_t* __restrict__ out, int64_t TH, int64_t C,
                            typename AccType<scalar_t>::type* __restrict__ delta) {
   using acc_t = typename AccType<scalar_t>::type;
-  const int64_t w = static_cast<int64_t>(blockIdx.x) * kWarpsPerBlock + threadIdx.x / kWarpSize;
+  const int64_t w = (static_cast<int64_t>(blockIdx.x) * kAttnThreads + threadIdx.x) / L;
   if (w >= TH) return;
-  const int lane = threadIdx.x % kWarpSize;
+  const LaneGroup<L> grp;
   acc_t d = acc_t(0);
 #pragma unroll
   for (int e = 0; e < E; ++e) {
-    const int64_t c = lane + e * kWarpSize;
+    const int64_t c = grp.sub + e * L;
     if (c < C) d += static_cast<acc_t>(grad_out[w * C + c]) * static_cast<acc_t>(out[w * C + c]);
   }
-  d = warp_sum(d);
-  if (lane == 0) delta[w] = d;
+  d = grp.sum(d);
+  if (grp.sub == 0) delta[w] = d;
 }
 
-template <typename scalar_t, int E>
-__global__ void __launch_bounds__(kWarpsPerBlock* kWarpSize)
+template <typename scalar_t, int L, int E>
+__global__ void __launch_bounds__(kAttnThreads, kAttnMinBlocks)
     attention_bwd_kernel(const scalar_t* __restrict__ grad_out, const scalar_t* __restrict__ q,
                          const scalar_t* __restrict__ k, const scalar_t* __restrict__ v,
                          const typename AccType<scalar_t>::type* __restrict__ lse,
@@ -66,9 +65,9 @@ __global__ void __launch_bounds__(kWarpsPerBlock* kWarpSize)
                          typename AccType<scalar_t>::type scale, scalar_t* __restrict__ dq,
                          scalar_t* __restrict__ dk, scalar_t* __restrict__ dv) {
   using acc_t = typename AccType<scalar_t>::type;
-  const int64_t w = static_cast<int64_t>(blockIdx.x) * kWarpsPerBlock + threadIdx.x / kWarpSize;
-  if (w >= T * H) return;  // whole warps leave together: the shuffles below stay full
-  const int lane = threadIdx.x % kWarpSize;
+  const int64_t w = (static_cast<int64_t>(blockIdx.x) * kAttnThreads + threadIdx.x) / L;
+  if (w >= T * H) return;  // whole groups leave together: their shuffles stay complete
+  const LaneGroup<L> grp;
   const int64_t x = w / H;
   const int64_t h = w % H;
   const int64_t row = w * C;
@@ -77,7 +76,7 @@ __global__ void __launch_bounds__(kWarpsPerBlock* kWarpSize)
   acc_t qx[E], kx[E], vx[E], dox[E], gq[E], gk[E], gv[E];
 #pragma unroll
   for (int e = 0; e < E; ++e) {
-    const int64_t c = lane + e * kWarpSize;
+    const int64_t c = grp.sub + e * L;
     const bool in = c < C;
     qx[e] = in ? static_cast<acc_t>(q[row + c]) : acc_t(0);
     kx[e] = in ? static_cast<acc_t>(k[row + c]) : acc_t(0);
@@ -88,35 +87,37 @@ __global__ void __launch_bounds__(kWarpsPerBlock* kWarpSize)
   if (on_grid(c0, g)) {
     const acc_t lse_x = lse[w];
     const acc_t delta_x = delta[w];
-    for_each_candidate(c0, image_id[x], exclude_same_image, g, order, offsets, image_id,
-                       [&](int64_t y) {
+    group_for_each_candidate(grp, c0, image_id[x], exclude_same_image, g, order, offsets,
+                             image_id, [&](int64_t y) {
       const int64_t wy = y * H + h;
       const int64_t yrow = wy * C;
-      acc_t qy[E], ky[E], vy[E], doy[E];
+      const acc_t lse_y = lse[wy];
+      const acc_t delta_y = delta[wy];
+      acc_t qy[E], ky[E], doy[E];
       // Partial dot products of this lane: <q_x,k_y>, <dO_x,v_y>, <q_y,k_x>, <dO_y,v_x>.
       acc_t s_xy = acc_t(0), dp_xy = acc_t(0), s_yx = acc_t(0), dp_yx = acc_t(0);
 #pragma unroll
       for (int e = 0; e < E; ++e) {
-        const int64_t c = lane + e * kWarpSize;
+        const int64_t c = grp.sub + e * L;
         const bool in = c < C;
         qy[e] = in ? static_cast<acc_t>(q[yrow + c]) : acc_t(0);
         ky[e] = in ? static_cast<acc_t>(k[yrow + c]) : acc_t(0);
-        vy[e] = in ? static_cast<acc_t>(v[yrow + c]) : acc_t(0);
+        const acc_t vy = in ? static_cast<acc_t>(v[yrow + c]) : acc_t(0);
         doy[e] = in ? static_cast<acc_t>(grad_out[yrow + c]) : acc_t(0);
         s_xy += qx[e] * ky[e];
-        dp_xy += dox[e] * vy[e];
+        dp_xy += dox[e] * vy;
         s_yx += qy[e] * kx[e];
         dp_yx += doy[e] * vx[e];
       }
-      s_xy = warp_sum(s_xy);
-      dp_xy = warp_sum(dp_xy);
-      s_yx = warp_sum(s_yx);
-      dp_yx = warp_sum(dp_yx);
+      s_xy = grp.sum(s_xy);
+      dp_xy = grp.sum(dp_xy);
+      s_yx = grp.sum(s_yx);
+      dp_yx = grp.sum(dp_yx);
       // x as the query of (x, y); lse_y is finite because x is a candidate of y.
       const acc_t p_xy = exp_acc(s_xy * scale - lse_x);
-      const acc_t p_yx = exp_acc(s_yx * scale - lse[wy]);
+      const acc_t p_yx = exp_acc(s_yx * scale - lse_y);
       const acc_t ds_xy = p_xy * (dp_xy - delta_x);
-      const acc_t ds_yx = p_yx * (dp_yx - delta[wy]);
+      const acc_t ds_yx = p_yx * (dp_yx - delta_y);
 #pragma unroll
       for (int e = 0; e < E; ++e) {
         gq[e] += ds_xy * ky[e];
@@ -127,7 +128,7 @@ __global__ void __launch_bounds__(kWarpsPerBlock* kWarpSize)
   }
 #pragma unroll
   for (int e = 0; e < E; ++e) {
-    const int64_t c = lane + e * kWarpSize;
+    const int64_t c = grp.sub + e * L;
     if (c < C) {
       dq[row + c] = static_cast<scalar_t>(gq[e] * scale);
       dk[row + c] = static_cast<scalar_t>(gk[e] * scale);
@@ -136,7 +137,7 @@ __global__ void __launch_bounds__(kWarpsPerBlock* kWarpSize)
   }
 }
 
-template <typename scalar_t, int E>
+template <typename scalar_t, int L, int E>
 void launch_bwd(const at::Tensor& grad_out, const at::Tensor& q, const at::Tensor& k,
                 const at::Tensor& v, const at::Tensor& out, const at::Tensor& lse,
                 const at::Tensor& cell, const at::Tensor& image_id, const at::Tensor& order,
@@ -145,14 +146,15 @@ void launch_bwd(const at::Tensor& grad_out, const at::Tensor& q, const at::Tenso
   using acc_t = typename AccType<scalar_t>::type;
   const int64_t T = q.size(0), H = q.size(1), C = q.size(2);
   const auto stream = at::cuda::getCurrentCUDAStream();
-  const int64_t blocks = blocks_for(T * H, kWarpsPerBlock);
   const at::Tensor delta = attention_delta(grad_out, out);
-  attention_bwd_kernel<scalar_t, E><<<blocks, kWarpsPerBlock * kWarpSize, 0, stream>>>(
-      grad_out.data_ptr<scalar_t>(), q.data_ptr<scalar_t>(), k.data_ptr<scalar_t>(),
-      v.data_ptr<scalar_t>(), lse.data_ptr<acc_t>(), delta.data_ptr<acc_t>(),
-      cell.data_ptr<int64_t>(), image_id.data_ptr<int64_t>(), order.data_ptr<int64_t>(),
-      offsets.data_ptr<int64_t>(), T, H, C, g, exclude_same_image, static_cast<acc_t>(scale),
-      dq.data_ptr<scalar_t>(), dk.data_ptr<scalar_t>(), dv.data_ptr<scalar_t>());
+  attention_bwd_kernel<scalar_t, L, E>
+      <<<blocks_for(T * H, kAttnThreads / L), kAttnThreads, 0, stream>>>(
+          grad_out.data_ptr<scalar_t>(), q.data_ptr<scalar_t>(), k.data_ptr<scalar_t>(),
+          v.data_ptr<scalar_t>(), lse.data_ptr<acc_t>(), delta.data_ptr<acc_t>(),
+          cell.data_ptr<int64_t>(), image_id.data_ptr<int64_t>(), order.data_ptr<int64_t>(),
+          offsets.data_ptr<int64_t>(), T, H, C, g, exclude_same_image,
+          static_cast<acc_t>(scale), dq.data_ptr<scalar_t>(), dk.data_ptr<scalar_t>(),
+          dv.data_ptr<scalar_t>());
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
 
@@ -166,9 +168,10 @@ at::Tensor attention_delta(const at::Tensor& grad_out, const at::Tensor& out) {
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, out.scalar_type(),
                                   "attention_delta", [&] {
     using acc_t = typename AccType<scalar_t>::type;
-    dispatch_head_dim(C, [&](auto e) {
-      attention_delta_kernel<scalar_t, decltype(e)::value>
-          <<<blocks_for(T * H, kWarpsPerBlock), kWarpsPerBlock * kWarpSize, 0,
+    dispatch_lanes<fwd_lane_channels<scalar_t>()>(C, [&](auto lanes, auto e) {
+      constexpr int L = decltype(lanes)::value;
+      attention_delta_kernel<scalar_t, L, decltype(e)::value>
+          <<<blocks_for(T * H, kAttnThreads / L), kAttnThreads, 0,
              at::cuda::getCurrentCUDAStream()>>>(grad_out.data_ptr<scalar_t>(),
                                                  out.data_ptr<scalar_t>(), T * H, C,
                                                  delta.data_ptr<acc_t>());
@@ -205,9 +208,10 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> windowed_attention_bwd_cuda(
   if (q.numel() == 0) return {dq, dk, dv};
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, q.scalar_type(),
                                   "windowed_attention_bwd_cuda", [&] {
-    dispatch_head_dim(q.size(2), [&](auto e) {
-      launch_bwd<scalar_t, decltype(e)::value>(go, qc, kc, vc, oc, lc, cells, img, ord, offs,
-                                               g, exclude_same_image, scale, dq, dk, dv);
+    dispatch_lanes<kBwdLaneChannels>(q.size(2), [&](auto lanes, auto e) {
+      launch_bwd<scalar_t, decltype(lanes)::value, decltype(e)::value>(
+          go, qc, kc, vc, oc, lc, cells, img, ord, offs, g, exclude_same_image, scale, dq, dk,
+          dv);
     });
   });
   return {dq, dk, dv};

@@ -13,11 +13,14 @@
 //   lse (T, H) float32 (float64 for float64 inputs): log-sum-exp of the scaled scores;
 //       -inf where out is 0 for that reason.
 //
-// One warp per (query, head), lanes over C (lane l holds channels l, l + 32, ...). The warp
-// walks the query's window through for_each_candidate, straight from offsets/order: no
-// candidate list, padding, gathered K/V or score matrix is ever stored. Online softmax in the
-// accumulation type (float32, float64 for float64), candidates in canonical order and a
-// fixed-order warp reduction: bit-identical results run to run.
+// A group of L lanes per (query, head) (L = 32 / 16 / ... by C, attention.cuh
+// dispatch_lanes; lane j holds channels j, j + L, ...). The group walks the query's window
+// through group_for_each_candidate, straight from offsets/order: no candidate list, padding,
+// gathered K/V or score matrix is ever stored, and the group's lanes fetch window bounds and
+// candidate indices side by side, so a candidate costs one dependent read of K and V rather
+// than a chain of four. Online softmax in the accumulation type (float32, float64 for
+// float64), candidates in canonical order and a fixed-order group reduction: bit-identical
+// results run to run.
 #include <ATen/ATen.h>
 #include <ATen/Dispatch.h>
 #include <c10/cuda/CUDAGuard.h>
@@ -33,11 +36,9 @@ namespace crossdepth_ops {
 namespace cuda {
 namespace {
 
-constexpr int kWarpsPerBlock = 8;
-
-// E: channels per lane, a compile-time constant so the per-lane arrays stay in registers.
-template <typename scalar_t, int E>
-__global__ void __launch_bounds__(kWarpsPerBlock* kWarpSize)
+// L lanes per (query, head), E channels per lane at most.
+template <typename scalar_t, int L, int E>
+__global__ void __launch_bounds__(kAttnThreads, kAttnMinBlocks)
     attention_fwd_kernel(const scalar_t* __restrict__ q, const scalar_t* __restrict__ k,
                          const scalar_t* __restrict__ v, const int64_t* __restrict__ cell,
                          const int64_t* __restrict__ image_id,
@@ -47,9 +48,9 @@ __global__ void __launch_bounds__(kWarpsPerBlock* kWarpSize)
                          typename AccType<scalar_t>::type scale, scalar_t* __restrict__ out,
                          typename AccType<scalar_t>::type* __restrict__ lse) {
   using acc_t = typename AccType<scalar_t>::type;
-  const int64_t w = static_cast<int64_t>(blockIdx.x) * kWarpsPerBlock + threadIdx.x / kWarpSize;
-  if (w >= T * H) return;  // whole warps leave together: the shuffles below stay full
-  const int lane = threadIdx.x % kWarpSize;
+  const int64_t w = (static_cast<int64_t>(blockIdx.x) * kAttnThreads + threadIdx.x) / L;
+  if (w >= T * H) return;  // whole groups leave together: their shuffles stay complete
+  const LaneGroup<L> grp;
   const int64_t t = w / H;
   const int64_t h = w % H;
   const int64_t row = w * C;  // (t * H + h) * C
@@ -58,55 +59,54 @@ __global__ void __launch_bounds__(kWarpsPerBlock* kWarpSize)
   acc_t qr[E], acc[E];
 #pragma unroll
   for (int e = 0; e < E; ++e) {
-    const int64_t c = lane + e * kWarpSize;
+    const int64_t c = grp.sub + e * L;
     qr[e] = c < C ? static_cast<acc_t>(q[row + c]) : acc_t(0);
     acc[e] = acc_t(0);
   }
   acc_t m = -std::numeric_limits<acc_t>::infinity();
   acc_t l = acc_t(0);
   if (on_grid(c0, g)) {
-    for_each_candidate(c0, image_id[t], exclude_same_image, g, order, offsets, image_id,
-                       [&](int64_t s) {
-                         const int64_t krow = (s * H + h) * C;
-                         acc_t dot = acc_t(0);
+    group_for_each_candidate(grp, c0, image_id[t], exclude_same_image, g, order, offsets,
+                             image_id, [&](int64_t s) {
+      const int64_t krow = (s * H + h) * C;
+      acc_t dot = acc_t(0);
+      acc_t vv[E];
 #pragma unroll
-                         for (int e = 0; e < E; ++e) {
-                           const int64_t c = lane + e * kWarpSize;
-                           if (c < C) dot += qr[e] * static_cast<acc_t>(k[krow + c]);
-                         }
-                         const acc_t score = warp_sum(dot) * scale;
-                         const acc_t m_new = score > m ? score : m;
-                         const acc_t corr = exp_acc(m - m_new);  // 0 at the first candidate
-                         const acc_t p = exp_acc(score - m_new);
-                         l = l * corr + p;
+      for (int e = 0; e < E; ++e) {
+        const int64_t c = grp.sub + e * L;
+        const bool in = c < C;
+        if (in) dot += qr[e] * static_cast<acc_t>(k[krow + c]);
+        vv[e] = in ? static_cast<acc_t>(v[krow + c]) : acc_t(0);
+      }
+      const acc_t score = grp.sum(dot) * scale;
+      const acc_t m_new = score > m ? score : m;
+      const acc_t corr = exp_acc(m - m_new);  // 0 at the first candidate
+      const acc_t p = exp_acc(score - m_new);
+      l = l * corr + p;
 #pragma unroll
-                         for (int e = 0; e < E; ++e) {
-                           const int64_t c = lane + e * kWarpSize;
-                           const acc_t vv = c < C ? static_cast<acc_t>(v[krow + c]) : acc_t(0);
-                           acc[e] = acc[e] * corr + p * vv;
-                         }
-                         m = m_new;
-                       });
+      for (int e = 0; e < E; ++e) acc[e] = acc[e] * corr + p * vv[e];
+      m = m_new;
+    });
   }
   const bool any = l > acc_t(0);
   const acc_t inv_l = any ? acc_t(1) / l : acc_t(0);
 #pragma unroll
   for (int e = 0; e < E; ++e) {
-    const int64_t c = lane + e * kWarpSize;
+    const int64_t c = grp.sub + e * L;
     if (c < C) out[row + c] = static_cast<scalar_t>(acc[e] * inv_l);
   }
-  if (lane == 0) lse[w] = any ? m + log_acc(l) : -std::numeric_limits<acc_t>::infinity();
+  if (grp.sub == 0) lse[w] = any ? m + log_acc(l) : -std::numeric_limits<acc_t>::infinity();
 }
 
-template <typename scalar_t, int E>
+template <typename scalar_t, int L, int E>
 void launch_fwd(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
                 const at::Tensor& cell, const at::Tensor& image_id, const at::Tensor& order,
                 const at::Tensor& offsets, const WindowGeom& g, bool exclude_same_image,
                 double scale, at::Tensor& out, at::Tensor& lse) {
   using acc_t = typename AccType<scalar_t>::type;
   const int64_t T = q.size(0), H = q.size(1), C = q.size(2);
-  attention_fwd_kernel<scalar_t, E>
-      <<<blocks_for(T * H, kWarpsPerBlock), kWarpsPerBlock * kWarpSize, 0,
+  attention_fwd_kernel<scalar_t, L, E>
+      <<<blocks_for(T * H, kAttnThreads / L), kAttnThreads, 0,
          at::cuda::getCurrentCUDAStream()>>>(
           q.data_ptr<scalar_t>(), k.data_ptr<scalar_t>(), v.data_ptr<scalar_t>(),
           cell.data_ptr<int64_t>(), image_id.data_ptr<int64_t>(), order.data_ptr<int64_t>(),
@@ -141,9 +141,9 @@ std::tuple<at::Tensor, at::Tensor> windowed_attention_fwd_cuda(
   if (T * H == 0) return {out, lse};
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, q.scalar_type(),
                                   "windowed_attention_fwd_cuda", [&] {
-    dispatch_head_dim(C, [&](auto e) {
-      launch_fwd<scalar_t, decltype(e)::value>(qc, kc, vc, cells, img, ord, offs, g,
-                                               exclude_same_image, scale, out, lse);
+    dispatch_lanes<fwd_lane_channels<scalar_t>()>(C, [&](auto lanes, auto e) {
+      launch_fwd<scalar_t, decltype(lanes)::value, decltype(e)::value>(
+          qc, kc, vc, cells, img, ord, offs, g, exclude_same_image, scale, out, lse);
     });
   });
   return {out, lse};
