@@ -12,6 +12,7 @@ every token, T >= 2^24). Skipped without a CUDA device or without the built exte
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 
 import pytest
@@ -318,6 +319,34 @@ def test_attention_low_precision_within_twice_torch_eager(rig_grid, dtype):
     ):
         err, base = rel_err(g, r), rel_err(e, r)
         assert err <= 2e-2 and err <= 2 * base, f"{name}: {err:.2e} vs eager {base:.2e}"
+
+
+@pytest.mark.parametrize(
+    ("dim", "heads"),
+    [(1, 3), (5, 2), (8, 1), (9, 3), (16, 5), (24, 2), (33, 1), (48, 3), (64, 2), (100, 1),
+     (128, 2), (129, 1), (200, 1), (256, 2)],
+)
+def test_attention_every_lane_group_matches_reference(dim, heads):
+    """The warp-level kernels' lane groups (L = 1 .. 32 lanes per (token, head), chosen from
+    C; odd head counts put several tokens in one warp) in float64 and float32 on dense cells
+    (more candidates per window range than lanes in a group), wrap-around and clipped rows,
+    and a grid narrower than the window (n_theta <= 2r: each cell once)."""
+    grids = (_dense_grid(900, 7, 3, 5, n_images=3, seed=dim),
+             _dense_grid(400, 3, 2, 5, n_images=2, seed=dim + 1))
+    for grid, (dtype, tol) in itertools.product(
+        grids, ((torch.float64, 1e-12), (torch.float32, 1e-5))
+    ):
+        q, k, v = _qkv(grid.n_tokens, heads, dim, dtype, dim)
+        go = torch.randn_like(q)
+        got = _fwd_bwd(q, k, v, grid, go, "cuda")
+        ref = _reference_fwd_bwd(q, k, v, grid, go)
+        for name, g, r in zip(
+            ("out", "dq", "dk", "dv"), (got[0], *got[2:]), (ref[0], *ref[2:]), strict=True
+        ):
+            assert rel_err(g, r) <= tol, f"{name} {dtype}"
+        finite = torch.isfinite(ref[1])
+        assert torch.equal(torch.isfinite(got[1]).cpu(), finite) and finite.any()
+        assert rel_err(got[1].cpu()[finite], ref[1][finite]) <= tol
 
 
 def test_attention_non_contiguous_inputs():

@@ -56,26 +56,27 @@ __device__ __forceinline__ int64_t lower_bound(const int64_t* __restrict__ keys,
   return lo;
 }
 
-// One thread per entry of offsets; the occupancy maximum is reduced per warp, then one
-// integer atomicMax per warp (order-independent, so deterministic).
+// One thread per entry of offsets: a binary search for offsets[c]; the occupancy of cell c,
+// offsets[c + 1] - offsets[c], takes the next lane's search (the warp's last lane searches
+// once more). The maximum is reduced per warp, then one integer atomicMax per warp
+// (order-independent, so deterministic).
 __global__ void offsets_kernel(const int64_t* __restrict__ sorted_keys, int64_t T,
                                int64_t n_cells, int64_t* __restrict__ offsets,
                                unsigned long long* __restrict__ max_occupancy) {
   const int64_t c = static_cast<int64_t>(blockIdx.x) * blockDim.x + threadIdx.x;
-  unsigned long long occupancy = 0;
-  if (c <= n_cells) {
-    const int64_t begin = lower_bound(sorted_keys, T, c);
-    offsets[c] = begin;
-    if (c < n_cells) {
-      occupancy = static_cast<unsigned long long>(lower_bound(sorted_keys, T, c + 1) - begin);
-    }
-  }
+  const int lane = static_cast<int>(threadIdx.x % kWarpSize);
+  const int64_t begin = c <= n_cells ? lower_bound(sorted_keys, T, c) : T;
+  if (c <= n_cells) offsets[c] = begin;
+  int64_t next = __shfl_down_sync(0xffffffffu, begin, 1);
+  if (lane == kWarpSize - 1 && c < n_cells) next = lower_bound(sorted_keys, T, c + 1);
+  unsigned long long occupancy =
+      c < n_cells ? static_cast<unsigned long long>(next - begin) : 0ull;
 #pragma unroll
   for (int m = kWarpSize / 2; m > 0; m >>= 1) {
     const unsigned long long other = __shfl_xor_sync(0xffffffffu, occupancy, m);
     occupancy = other > occupancy ? other : occupancy;
   }
-  if ((threadIdx.x % kWarpSize) == 0 && occupancy > 0) atomicMax(max_occupancy, occupancy);
+  if (lane == 0 && occupancy > 0) atomicMax(max_occupancy, occupancy);
 }
 
 }  // namespace

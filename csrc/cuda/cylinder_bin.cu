@@ -20,8 +20,9 @@
 // atan2 may differ by an ulp from the host library; SPEC.md tolerates that at bin edges.
 //
 // Launches: init + reduce + cells when h_range is None, cells alone otherwise. The per-frame
-// min/max use integer atomics on an order-preserving encoding of the floats: exact, and
-// independent of the order in which the atomics land. Nothing is read back to the host.
+// min/max use integer atomics on an order-preserving encoding of the floats (reduced in the
+// warp first where its tokens share a frame): exact, and independent of the order in which
+// the atomics land. Nothing is read back to the host.
 #include <ATen/ATen.h>
 #include <c10/cuda/CUDAGuard.h>
 
@@ -98,15 +99,37 @@ __global__ void reduce_range_kernel(const scalar_t* __restrict__ points,
                                     const bool* __restrict__ valid, int64_t T,
                                     int64_t n_frames, unsigned long long* __restrict__ enc) {
   const int64_t t = static_cast<int64_t>(blockIdx.x) * blockDim.x + threadIdx.x;
-  if (t >= T) return;
-  const int64_t f = frame_id[t];
+  // No early return: the whole warp takes part in the reduction below.
+  const bool in = t < T;
+  const int64_t f = in ? frame_id[t] : -1;
   scalar_t theta, h;
-  if (!project(points + 3 * t, valid[t], f, n_frames, theta, h)) return;
+  const bool ok = in && project(points + 3 * t, valid[t], f, n_frames, theta, h);
   // -0 and +0 are one value for min/max: encode +0, so a frame's range never reports -0
   // (the Warp backend does the same).
-  const unsigned long long e = encode(add_rn(h, scalar_t(0)));
-  atomicMin(enc + 2 * f, e);
-  atomicMax(enc + 2 * f + 1, e);
+  unsigned long long lo = ok ? encode(add_rn(h, scalar_t(0))) : kEmptyMin;
+  unsigned long long hi = ok ? lo : 0ull;
+  // Where the warp's valid tokens share one frame (the usual case: frames are contiguous),
+  // reduce in the warp and let one lane publish: 2 atomics per warp on the frame's two
+  // words instead of 2 per token (they all hit the same address, so they serialise).
+  const unsigned any = __ballot_sync(0xffffffffu, ok);
+  if (any == 0u) return;  // no valid token in this warp (uniform)
+  const int64_t f0 = __shfl_sync(0xffffffffu, f, __ffs(static_cast<int>(any)) - 1);
+  if (__all_sync(0xffffffffu, !ok || f == f0)) {
+#pragma unroll
+    for (int m = kWarpSize / 2; m > 0; m >>= 1) {
+      const unsigned long long olo = __shfl_xor_sync(0xffffffffu, lo, m);
+      const unsigned long long ohi = __shfl_xor_sync(0xffffffffu, hi, m);
+      lo = olo < lo ? olo : lo;
+      hi = ohi > hi ? ohi : hi;
+    }
+    if (threadIdx.x % kWarpSize == 0) {
+      atomicMin(enc + 2 * f0, lo);
+      atomicMax(enc + 2 * f0 + 1, hi);
+    }
+  } else if (ok) {
+    atomicMin(enc + 2 * f, lo);
+    atomicMax(enc + 2 * f + 1, hi);
+  }
 }
 
 // One thread per token; threads t < n_frames also publish the range of frame t.
