@@ -583,13 +583,22 @@ def _dense_mask(grid: CylinderGrid) -> Tensor:
 
 
 def _dense_fwd(q: Tensor, k: Tensor, v: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
-    """Masked attention in q's dtype (torch's own low-precision arithmetic) -> (out, lse)."""
+    """Masked attention in q's dtype (torch's own low-precision arithmetic) -> (out, lse).
+
+    One head at a time: at 2x (T = 23,040) all eight float64 (T, T) score matrices at once
+    would need 34 GB, more than an 80 GB H100 holds next to the rest of the test session.
+    """
     scale = q.shape[-1] ** -0.5
-    s = torch.einsum("thc,shc->hts", q, k) * scale
-    s = s.masked_fill(~mask.to(q.device)[None], -math.inf)
-    lse = torch.logsumexp(s.float(), dim=-1).transpose(0, 1)
-    p = torch.softmax(s, dim=-1).nan_to_num(0.0)
-    return torch.einsum("hts,shc->thc", p, v), lse
+    not_mask = ~mask.to(q.device)
+    outs, lses = [], []
+    for h in range(q.shape[1]):
+        s = (q[:, h] @ k[:, h].T) * scale
+        s = s.masked_fill(not_mask, -math.inf)
+        lses.append(torch.logsumexp(s.float(), dim=-1))
+        p = torch.softmax(s, dim=-1).nan_to_num(0.0)
+        outs.append(p @ v[:, h])
+        del s, p
+    return torch.stack(outs, 1), torch.stack(lses, 1)
 
 
 def _dense_grid(
