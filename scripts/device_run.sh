@@ -6,6 +6,7 @@
 #   attention kernels, NCU_KERNELS a regex of kernel names)
 #   TESTS  the test paths to run on the GPU (default tests/test_cuda_backend.py)
 #   BENCH_ARGS  extra arguments of benchmarks.report (e.g. --configs paper,4x)
+#   SAN_TOOLS  compute-sanitizer tools (default: memcheck racecheck)
 #   T_BUILD, T_TEST, T_SANITIZE, T_TIMING, T_BENCH, T_MODEL  per-stage time limits [s]
 # Files: $OUT/device_run.tar.gz (all logs, JSON, plots) and $OUT/summary.txt.
 set -uo pipefail
@@ -46,7 +47,7 @@ if has test; then
     pack
 fi
 if has sanitize && [ -f scripts/sanitize.py ]; then
-    for tool in memcheck racecheck; do
+    for tool in ${SAN_TOOLS:-memcheck racecheck}; do
         timeout "${T_SANITIZE:-120}" compute-sanitizer --tool "$tool" --error-exitcode 9 $PY scripts/sanitize.py --ops \
             > "$LOG/sanitize_$tool.log" 2>&1
         summary "sanitize $tool rc=$? $(grep -E 'ERROR SUMMARY' "$LOG/sanitize_$tool.log" | tail -1)"
