@@ -67,28 +67,6 @@ __device__ __forceinline__ double exp_acc(double x) { return exp(x); }
 __device__ __forceinline__ float log_acc(float x) { return logf(x); }
 __device__ __forceinline__ double log_acc(double x) { return log(x); }
 
-// a / b for a >= 0, b > 0: in 32-bit arithmetic where both fit (the usual case; a 64-bit
-// division is a long software sequence on the GPU, and the attention kernels do several per
-// (token, head)), else in 64-bit.
-__device__ __forceinline__ int64_t div_nonneg(int64_t a, int64_t b) {
-  if (((a | b) >> 32) == 0) {
-    return static_cast<int64_t>(static_cast<uint32_t>(a) / static_cast<uint32_t>(b));
-  }
-  return a / b;
-}
-
-// a mod b in [0, b) for any a, b > 0 (floor-mod).
-__device__ __forceinline__ int64_t floor_mod(int64_t a, int64_t b) {
-  if (a >= 0) return a - div_nonneg(a, b) * b;
-  const int64_t m = -(a + 1);  // >= 0
-  return b - 1 - (m - div_nonneg(m, b) * b);
-}
-
-// The cell's frame f, row v and column u (cell = (f * n_h + v) * n_theta + u, on the grid).
-struct CellCoords {
-  int64_t f, v, u;
-};
-
 // Static description of the window: the grid's shape, the window radius r = (K_W-1)/2 and
 // the number of cells n_cells = n_frames * n_h * n_theta (offsets has n_cells + 1 entries).
 struct WindowGeom {
@@ -97,12 +75,6 @@ struct WindowGeom {
   int64_t r;
   int64_t n_cells;
 };
-
-__device__ __forceinline__ CellCoords cell_coords(int64_t cell, const WindowGeom& g) {
-  const int64_t fv = div_nonneg(cell, g.n_theta);
-  const int64_t f = div_nonneg(fv, g.n_h);
-  return CellCoords{f, fv - f * g.n_h, cell - fv * g.n_theta};
-}
 
 // A token takes part when its cell lies on the grid. The public layer cannot check cell
 // values on CUDA without a host read, so the kernels treat any other value like -1 (invalid)
@@ -139,11 +111,15 @@ template <typename Fn>
 __device__ __forceinline__ void for_each_window_range(int64_t cell, const WindowGeom& g,
                                                       const int64_t* __restrict__ offsets,
                                                       Fn&& fn) {
-  const auto [f, v, u] = cell_coords(cell, g);
+  const int64_t plane = g.n_h * g.n_theta;
+  const int64_t f = cell / plane;
+  const int64_t v = (cell / g.n_theta) % g.n_h;
+  const int64_t u = cell % g.n_theta;
   const int64_t d_lo = -g.r;
   const int64_t d_hi = g.r < g.n_theta - g.r - 1 ? g.r : g.n_theta - g.r - 1;
-  const int64_t len = d_hi - d_lo + 1;          // cells per row, 1 <= len <= n_theta
-  const int64_t a = floor_mod(u + d_lo, g.n_theta);  // first cell of the row
+  const int64_t len = d_hi - d_lo + 1;  // cells per row, 1 <= len <= n_theta
+  int64_t a = (u + d_lo) % g.n_theta;   // first cell of the row, floor-mod
+  if (a < 0) a += g.n_theta;
   const int64_t v_lo = v - g.r < 0 ? 0 : v - g.r;
   const int64_t v_hi = v + g.r > g.n_h - 1 ? g.n_h - 1 : v + g.r;
   for (int64_t vv = v_lo; vv <= v_hi; ++vv) {
@@ -228,10 +204,14 @@ __device__ __forceinline__ void group_for_each_candidate(
     const LaneGroup<L>& grp, int64_t cell, int64_t img, bool exclude_same_image,
     const WindowGeom& g, const int64_t* __restrict__ order, const int64_t* __restrict__ offsets,
     const int64_t* __restrict__ image_id, Fn&& fn) {
-  const auto [f, v, u] = cell_coords(cell, g);
+  const int64_t plane = g.n_h * g.n_theta;
+  const int64_t f = cell / plane;
+  const int64_t v = (cell / g.n_theta) % g.n_h;
+  const int64_t u = cell % g.n_theta;
   const int64_t d_hi = g.r < g.n_theta - g.r - 1 ? g.r : g.n_theta - g.r - 1;
-  const int64_t len = d_hi + g.r + 1;               // cells per row, 1 <= len <= n_theta
-  const int64_t a = floor_mod(u - g.r, g.n_theta);  // first cell of the row
+  const int64_t len = d_hi + g.r + 1;  // cells per row, 1 <= len <= n_theta
+  int64_t a = (u - g.r) % g.n_theta;   // first cell of the row, floor-mod
+  if (a < 0) a += g.n_theta;
   const int64_t v_lo = v - g.r < 0 ? 0 : v - g.r;
   const int64_t v_hi = v + g.r > g.n_h - 1 ? g.n_h - 1 : v + g.r;
   const int64_t n_slots = 2 * (v_hi - v_lo + 1);  // slot 2i + part: row v_lo + i, part 0/1
@@ -241,8 +221,8 @@ __device__ __forceinline__ void group_for_each_candidate(
     int64_t my_begin = 0, my_end = 0;
     const int64_t slot = s0 + grp.sub;
     if (slot < n_slots) {
-      const int64_t row = (f * g.n_h + v_lo + (slot >> 1)) * g.n_theta;
-      if ((slot & 1) == 0) {
+      const int64_t row = (f * g.n_h + v_lo + slot / 2) * g.n_theta;
+      if (slot % 2 == 0) {
         my_begin = offsets[row + a];
         my_end = offsets[row + (wraps ? g.n_theta : a + len)];
       } else if (wraps) {
