@@ -86,7 +86,7 @@ def cylinder_bin(
         points, frame_id, valid, n_theta, n_h, h_range, n_frames
     )
     name = resolve_backend(backend, points.device)
-    return custom_ops.cylinder_bin_op(
+    return custom_ops.cylinder_bin(
         points, frame_id, valid, h_range, n_frames, n_theta, n_h, name
     )
 
@@ -110,7 +110,7 @@ def bucket_sort(
     checks.check_int("n_cells", n_cells, 1)
     cell = checks.check_cell(cell, n_cells)
     name = resolve_backend(backend, cell.device)
-    order, offsets, max_occupancy = custom_ops.bucket_sort_op(cell, n_cells, name)
+    order, offsets, max_occupancy = custom_ops.bucket_sort(cell, n_cells, name)
     if return_max_occupancy:
         return order, offsets, max_occupancy
     return order, offsets
@@ -176,11 +176,11 @@ def build_grid(
     )
     image_id = checks.check_ids("image_id", image_id, points.shape[0], points.device)
     name = resolve_backend(backend, points.device)
-    cell, h_out = custom_ops.cylinder_bin_op(
+    cell, h_out = custom_ops.cylinder_bin(
         points, frame_id, valid, h_range, n_frames, n_theta, n_h, name
     )
     n_cells = n_frames * n_h * n_theta
-    order, offsets, max_occupancy = custom_ops.bucket_sort_op(cell, n_cells, name)
+    order, offsets, max_occupancy = custom_ops.bucket_sort(cell, n_cells, name)
     return CylinderGrid(
         cell=cell,
         image_id=image_id,
@@ -266,7 +266,7 @@ def windowed_attention(
         scale = q.shape[-1] ** -0.5
     elif isinstance(scale, bool) or not isinstance(scale, (int, float)) or not math.isfinite(scale):
         raise TypeError(f"scale: expected a finite float or None, got {scale!r}")
-    out, lse = custom_ops.windowed_attention_op(
+    out, lse = custom_ops.windowed_attention(
         q.contiguous(), k.contiguous(), v.contiguous(),
         grid.cell, grid.image_id, grid.order, grid.offsets,
         grid.n_theta, grid.n_h, grid.window, grid.exclude_same_image, float(scale), name,

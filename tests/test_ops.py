@@ -108,3 +108,63 @@ def test_grid_fields(cpu_backend):
     assert int(grid.max_occupancy) == int(grid.offsets.diff().max())
     assert torch.equal(grid.valid, grid.cell >= 0)
     assert grid.h_range.shape == (2, 2)
+
+
+def _public_fwd_bwd(backend: str, seed: int) -> tuple[torch.Tensor, ...]:
+    """Grid, attention output and gradients through the public functions."""
+    g = torch.Generator().manual_seed(seed)
+    points = torch.randn(300, 3, generator=g, dtype=torch.float64) * 3
+    image_id = torch.randint(0, 3, (300,), generator=g)
+    grid = cdo.build_grid(points, image_id, n_theta=24, n_h=6, backend=backend)
+    q, k, v = (
+        torch.randn(300, 2, 8, generator=g, dtype=torch.float64, requires_grad=True)
+        for _ in range(3)
+    )
+    out, lse = cdo.windowed_attention(q, k, v, grid, return_lse=True, backend=backend)
+    grads = torch.autograd.grad(out, (q, k, v), torch.randn(out.shape, generator=g,
+                                                              dtype=out.dtype))
+    return grid.cell, grid.order, grid.offsets, grid.h_range, out, lse, *grads
+
+
+def test_plain_eager_path_is_bit_identical_to_the_custom_ops(cpu_backend, monkeypatch):
+    """The public functions' direct eager path (no custom-op layer) and the custom ops give
+    the same grid, outputs and gradients, bit for bit."""
+    direct = _public_fwd_bwd(cpu_backend, 3)
+    monkeypatch.setattr(custom_ops, "plain_eager", lambda *tensors: False)
+    through_ops = _public_fwd_bwd(cpu_backend, 3)
+    for a, b in zip(direct, through_ops, strict=True):
+        assert torch.equal(a, b)
+
+
+def test_plain_eager_only_without_modes_tracing_or_subclasses():
+    t = torch.zeros(3)
+    assert custom_ops.plain_eager(t, None, torch.nn.Parameter(torch.zeros(2)))
+    assert not custom_ops.plain_eager(torch.zeros(3, device="meta"))
+    with torch.device("cpu"):  # a torch function mode
+        assert not custom_ops.plain_eager(t)
+    from torch._subclasses.fake_tensor import FakeTensorMode
+
+    with FakeTensorMode() as mode:
+        assert not custom_ops.plain_eager(t)
+        fake = mode.from_tensor(t)
+    assert not custom_ops.plain_eager(fake)
+    seen = []
+
+    @torch.compile(backend="eager", fullgraph=True)
+    def traced(x):
+        seen.append(custom_ops.plain_eager(x))
+        return x + 1
+
+    traced(t)
+    assert seen == [False]
+
+
+def test_public_attention_without_grad_takes_no_autograd_node(cpu_backend):
+    grid = random_rig_grid(120, 3, 1, backend=cpu_backend)
+    q, k, v = (torch.randn(120, 2, 4, dtype=torch.float64) for _ in range(3))
+    out = cdo.windowed_attention(q, k, v, grid, backend=cpu_backend)
+    assert out.grad_fn is None
+    q.requires_grad_(True)
+    with torch.no_grad():
+        assert cdo.windowed_attention(q, k, v, grid, backend=cpu_backend).grad_fn is None
+    assert cdo.windowed_attention(q, k, v, grid, backend=cpu_backend).grad_fn is not None
