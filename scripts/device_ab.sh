@@ -1,0 +1,69 @@
+#!/usr/bin/env bash
+# A/B of two kernel versions on one GPU in one device call: the tree as it is (A) against
+# the tree with a patch applied (B), so that both are timed on the same card.
+#   bash scripts/device_ab.sh scripts/patches/gpu-next.patch
+# Builds A and B in copies under /tmp (at the same time, half the cores each), runs TESTS
+# (default tests/test_cuda_backend.py) on B, then benchmarks/cuda_timing.py on A, B, A, B
+# (CUDA_TIMING_CONFIGS, default paper,4x,1M), and prints a table of the medians.
+#   TESTS, T_BUILD, T_TEST, T_TIMING  as in scripts/device_run.sh
+# Files: $OUT/device_ab.tar.gz (logs, the four timing JSONs) and $OUT/ab_summary.txt.
+set -uo pipefail
+cd "$(dirname "$0")/.."
+patch_file=$(realpath "${1:?usage: device_ab.sh PATCH}")
+OUT=${OUT:-$PWD/benchmarks/out}
+LOG=$OUT/ab
+mkdir -p "$LOG"
+export PYTHONUNBUFFERED=1 TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-9.0}
+export CUDA_TIMING_CONFIGS=${CUDA_TIMING_CONFIGS:-paper,4x,1M}
+PY=${PY:-python3}
+jobs=$(( $(nproc) / 2 > 0 ? $(nproc) / 2 : 1 ))
+summary() { echo "$*" | tee -a "$OUT/ab_summary.txt"; }
+pack() { tar -czf "$OUT/device_ab.tar.gz" -C "$OUT" ab; }
+
+summary "date $(date -u +%FT%TZ) gpu $(nvidia-smi --query-gpu=name --format=csv,noheader 2>&1)"
+for v in A B; do
+    rm -rf "/tmp/ab_$v" && mkdir -p "/tmp/ab_$v"
+    tar --exclude=./build --exclude=./benchmarks/out --exclude="./.venv*" -cf - . \
+        | tar -xf - -C "/tmp/ab_$v"
+done
+if ! (cd /tmp/ab_B && { patch -p1 < "$patch_file" || git apply "$patch_file"; }) \
+        > "$LOG/patch.log" 2>&1; then
+    summary "patch FAILED"; cat "$LOG/patch.log"; exit 1
+fi
+for v in A B; do
+    (cd "/tmp/ab_$v" && MAX_JOBS=$jobs timeout "${T_BUILD:-300}" $PY setup.py build_ext --inplace \
+        > "$LOG/build_$v.log" 2>&1; echo $? > "$LOG/build_$v.rc") &
+done
+wait
+for v in A B; do summary "build $v rc=$(cat "$LOG/build_$v.rc")"; done
+# shellcheck disable=SC2086
+(cd /tmp/ab_B && PYTHONPATH=/tmp/ab_B timeout "${T_TEST:-400}" $PY -m pytest -q --tb=short \
+    -p no:cacheprovider ${TESTS:-tests/test_cuda_backend.py} > "$LOG/tests_B.log" 2>&1)
+summary "tests B rc=$? $(tail -1 "$LOG/tests_B.log")"
+pack
+for run in A1 B1 A2 B2; do
+    v=${run:0:1}
+    mkdir -p "$LOG/$run"
+    (cd "/tmp/ab_$v" && PYTHONPATH=/tmp/ab_$v OUT=$LOG/$run timeout "${T_TIMING:-120}" \
+        $PY benchmarks/cuda_timing.py > "$LOG/$run/timing.log" 2>&1)
+    summary "timing $run rc=$?"
+    pack
+done
+$PY - "$LOG" <<'EOF' | tee -a "$OUT/ab_summary.txt"
+import json, sys
+from pathlib import Path
+log = Path(sys.argv[1])
+runs = {r: json.loads((log / r / "timing_cuda.json").read_text())
+        for r in ("A1", "B1", "A2", "B2") if (log / r / "timing_cuda.json").exists()}
+keys = ("grid_ms", "fwd_ms", "bwd_ms", "pipeline_ms", "pipeline_graph_ms", "sdpa_fwdbwd_ms",
+        "fwd_warp_ms", "fwd_tiled_ms", "bwd_warp_ms", "bwd_tiled_ms")
+print(f"{'config':8} {'metric':18} " + " ".join(f"{r:>9}" for r in runs))
+for config in ("paper", "2x", "4x", "1M"):
+    for key in keys:
+        vals = [runs[r].get(config, {}).get(key) for r in runs]
+        if any(isinstance(x, (int, float)) for x in vals):
+            cells = " ".join(f"{x:9.4g}" if isinstance(x, (int, float)) else f"{'-':>9}"
+                             for x in vals)
+            print(f"{config:8} {key:18} {cells}")
+EOF
+pack
