@@ -4,7 +4,7 @@
 
 Times bin + sort, attention fwd, bwd, fwd+bwd, the whole pipeline eagerly, through the
 public API, and replayed from a CUDA graph, and dense flash SDPA fwd+bwd on the same q, k, v;
-and the two forward kernels side by side (``fwd_warp_ms``: warp per (query, head);
+and the two forward kernels side by side (``fwd_warp_ms``: lane groups per (query, head);
 ``fwd_tiled_ms``: block per (cell, head) on tensor cores), forced with CROSSDEPTH_OPS_CUDA_FWD,
 and the two backward kernels likewise (``bwd_warp_ms``, ``bwd_tiled_ms``; CROSSDEPTH_OPS_CUDA_BWD).
 At 1M only the attention kernels are timed. The JSON is rewritten after every config.
