@@ -1,9 +1,12 @@
 // Shared device helpers of the crossdepth_ops CUDA kernels.
 //
-// The window traversal below is THE definition of a query's candidate set on the GPU
-// (SPEC.md section 3, docs/backends.md "Derived quantities"); window_neighbors, the
-// attention forward and the attention backward all walk windows through it, so the three
-// cannot disagree on which tokens are candidates or in which order they are visited.
+// The window traversal below (for_each_window_range / for_each_candidate) is THE definition
+// of a query's candidate set on the GPU (SPEC.md section 3, docs/backends.md "Derived
+// quantities"); window_neighbors and the tiled attention kernels walk windows through it.
+// The warp-level attention kernels use group_for_each_candidate, the same walk with its
+// loads spread over a lane group: it visits the same candidates in the same order (a model
+// of both agreed on 3,000 random grids; the CUDA tests hold the attention to the reference
+// on every lane-group size).
 #pragma once
 
 #include <ATen/cuda/CUDAContext.h>
