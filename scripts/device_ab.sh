@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # A/B of two kernel versions on one GPU in one device call: the tree as it is (A) against
-# the tree with a patch applied (B), so that both are timed on the same card.
-#   bash scripts/device_ab.sh scripts/patches/gpu-next.patch
+# the tree with one or more patches applied in order (B), so that both are timed on the same
+# card.
+#   bash scripts/device_ab.sh scripts/patches/gpu-next.patch [scripts/patches/lane-pairs.patch]
 # Builds A and B in copies under /tmp (at the same time, half the cores each), runs TESTS
 # (default tests/test_cuda_backend.py) on B, then benchmarks/cuda_timing.py on A, B, A, B
 # (CUDA_TIMING_CONFIGS, default paper,4x,1M), and prints a table of the medians.
@@ -9,7 +10,9 @@
 # Files: $OUT/device_ab.tar.gz (logs, the four timing JSONs) and $OUT/ab_summary.txt.
 set -uo pipefail
 cd "$(dirname "$0")/.."
-patch_file=$(realpath "${1:?usage: device_ab.sh PATCH}")
+[ $# -ge 1 ] || { echo "usage: device_ab.sh PATCH [PATCH ...]"; exit 2; }
+patches=()
+for p in "$@"; do patches+=("$(realpath "$p")"); done
 OUT=${OUT:-$PWD/benchmarks/out}
 LOG=$OUT/ab
 mkdir -p "$LOG"
@@ -26,10 +29,13 @@ for v in A B; do
     tar --exclude=./build --exclude=./benchmarks/out --exclude="./.venv*" -cf - . \
         | tar -xf - -C "/tmp/ab_$v"
 done
-if ! (cd /tmp/ab_B && { patch -p1 < "$patch_file" || git apply "$patch_file"; }) \
-        > "$LOG/patch.log" 2>&1; then
-    summary "patch FAILED"; cat "$LOG/patch.log"; exit 1
-fi
+for p in "${patches[@]}"; do
+    if ! (cd /tmp/ab_B && { patch -p1 --no-backup-if-mismatch < "$p" || git apply "$p"; }) \
+            >> "$LOG/patch.log" 2>&1; then
+        summary "patch FAILED: $p"; cat "$LOG/patch.log"; exit 1
+    fi
+    summary "applied $p"
+done
 for v in A B; do
     (cd "/tmp/ab_$v" && MAX_JOBS=$jobs timeout "${T_BUILD:-300}" $PY setup.py build_ext --inplace \
         > "$LOG/build_$v.log" 2>&1; echo $? > "$LOG/build_$v.rc") &
