@@ -157,6 +157,14 @@ def test_plain_eager_only_without_modes_tracing_or_subclasses():
 
     traced(t)
     assert seen == [False]
+    inside = []
+
+    def loss(x):
+        inside.append(custom_ops.plain_eager(x))
+        return x.sum()
+
+    torch.func.grad(loss)(t)
+    assert inside == [False]
 
 
 def test_public_attention_without_grad_takes_no_autograd_node(cpu_backend):

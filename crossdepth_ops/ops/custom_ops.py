@@ -25,10 +25,10 @@ from .registry import kernels
 
 def plain_eager(*tensors: Tensor | None) -> bool:
     """True when a call may bypass the custom-op layer: not being traced (torch.compile,
-    export), no torch function or dispatch mode active (a ``with torch.device(...)`` block
-    counts as one), and every tensor a plain (or Parameter) tensor that is not on the meta
-    device."""
-    if torch.compiler.is_compiling():
+    export), no torch.func transform (grad, vmap, ...), no torch function or dispatch mode
+    active (a ``with torch.device(...)`` block counts as one), and every tensor a plain (or
+    Parameter) tensor that is not on the meta device."""
+    if torch.compiler.is_compiling() or torch._C._are_functorch_transforms_active():
         return False
     if torch._C._len_torch_function_stack() or torch._C._len_torch_dispatch_stack():
         return False
