@@ -17,7 +17,8 @@ ATTENTION_DTYPES: dict[str, tuple[torch.dtype, ...]] = {
     "cuda": checks.FLOAT_DTYPES,
     "warp": (torch.float32, torch.float64),
 }
-# Largest head dim C per backend (None: any). The CUDA kernels keep C / 32 channels per lane.
+# Largest head dim C per backend (None: any). The CUDA kernels hold at most 8 channels in each
+# of a warp's 32 lanes (csrc/cuda/attention.cuh kMaxHeadDim).
 ATTENTION_MAX_HEAD_DIM: dict[str, int | None] = {"torch": None, "cuda": 256, "warp": None}
 
 

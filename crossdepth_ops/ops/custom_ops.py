@@ -22,6 +22,8 @@ from torch import Tensor
 
 from .registry import kernels
 
+_PLAIN_TENSOR_TYPES = (Tensor, torch.nn.Parameter)
+
 
 def plain_eager(*tensors: Tensor | None) -> bool:
     """True when a call may bypass the custom-op layer: not being traced (torch.compile,
@@ -35,9 +37,6 @@ def plain_eager(*tensors: Tensor | None) -> bool:
     return all(
         t is None or (type(t) in _PLAIN_TENSOR_TYPES and not t.is_meta) for t in tensors
     )
-
-
-_PLAIN_TENSOR_TYPES = (Tensor, torch.nn.Parameter)
 
 
 def _lse_dtype(dtype: torch.dtype) -> torch.dtype:
@@ -204,14 +203,18 @@ def _setup_context(ctx, inputs, output) -> None:
 
 
 def _backward(ctx, grad_out, grad_lse):
+    """The backward of windowed_attention_op and of _EagerWindowedAttention: the backward op,
+    or its backend call directly in plain eager mode."""
     if grad_out is None:
         return (None,) * 13
     q, k, v, out, lse, cell, image_id, order, offsets = ctx.saved_tensors
     n_theta, n_h, window, exclude, scale, backend = ctx.params
-    dq, dk, dv = windowed_attention_backward_op(
-        grad_out.contiguous(), q, k, v, out, lse, cell, image_id, order, offsets,
-        n_theta, n_h, window, exclude, scale, backend,
-    )
+    args = (grad_out.contiguous(), q, k, v, out, lse, cell, image_id, order, offsets,
+            n_theta, n_h, window, exclude, scale, backend)
+    if plain_eager(*args[:10]):
+        dq, dk, dv = kernels(backend).windowed_attention_bwd(*args[:-1])
+    else:
+        dq, dk, dv = windowed_attention_backward_op(*args)
     return dq, dk, dv, None, None, None, None, None, None, None, None, None, None
 
 
@@ -232,17 +235,7 @@ class _EagerWindowedAttention(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad_out, grad_lse):
-        if grad_out is None:
-            return (None,) * 13
-        q, k, v, out, lse, cell, image_id, order, offsets = ctx.saved_tensors
-        n_theta, n_h, window, exclude, scale, backend = ctx.params
-        args = (grad_out.contiguous(), q, k, v, out, lse, cell, image_id, order, offsets,
-                n_theta, n_h, window, exclude, scale, backend)
-        if plain_eager(*args[:10]):
-            dq, dk, dv = kernels(backend).windowed_attention_bwd(*args[:-1])
-        else:
-            dq, dk, dv = windowed_attention_backward_op(*args)
-        return (dq, dk, dv) + (None,) * 10
+        return _backward(ctx, grad_out, grad_lse)
 
 
 def windowed_attention(

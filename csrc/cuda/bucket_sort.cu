@@ -69,13 +69,9 @@ __global__ void offsets_kernel(const int64_t* __restrict__ sorted_keys, int64_t 
   if (c <= n_cells) offsets[c] = begin;
   int64_t next = __shfl_down_sync(0xffffffffu, begin, 1);
   if (lane == kWarpSize - 1 && c < n_cells) next = lower_bound(sorted_keys, T, c + 1);
-  unsigned long long occupancy =
-      c < n_cells ? static_cast<unsigned long long>(next - begin) : 0ull;
-#pragma unroll
-  for (int m = kWarpSize / 2; m > 0; m >>= 1) {
-    const unsigned long long other = __shfl_xor_sync(0xffffffffu, occupancy, m);
-    occupancy = other > occupancy ? other : occupancy;
-  }
+  using u64 = unsigned long long;
+  const u64 occupancy = warp_reduce(c < n_cells ? static_cast<u64>(next - begin) : u64{0},
+                                    [](u64 x, u64 y) { return y > x ? y : x; });
   if (lane == 0 && occupancy > 0) atomicMax(max_occupancy, occupancy);
 }
 

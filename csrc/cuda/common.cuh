@@ -54,14 +54,12 @@ inline void check_input(const at::Tensor& t, const char* name, at::ScalarType dt
               t.device());
 }
 
-// Sum over the 32 lanes of a warp; every lane gets the total. The butterfly order is
-// fixed, so the result is bit-identical run to run.
-template <typename acc_t>
-__device__ __forceinline__ acc_t warp_sum(acc_t x) {
+// op-reduction over the 32 lanes of a warp (all lanes take part); every lane gets the result.
+// The butterfly order is fixed, so the result is bit-identical run to run.
+template <typename T, typename Op>
+__device__ __forceinline__ T warp_reduce(T x, Op op) {
 #pragma unroll
-  for (int m = kWarpSize / 2; m > 0; m >>= 1) {
-    x += __shfl_xor_sync(0xffffffffu, x, m);
-  }
+  for (int m = kWarpSize / 2; m > 0; m >>= 1) x = op(x, __shfl_xor_sync(0xffffffffu, x, m));
   return x;
 }
 
@@ -101,37 +99,64 @@ inline WindowGeom make_geom(int64_t n_theta, int64_t n_h, int64_t window,
   return WindowGeom{n_theta, n_h, (window - 1) / 2, n_cells};
 }
 
-// Calls fn(begin, end) for each contiguous range [begin, end) of SORTED positions that
-// makes up the window of `cell` (on the grid), in canonical order: rows v'
-// ascending, then angular offsets d = -r .. min(r, n_theta - r - 1) ascending.
+// The rows of the window of `cell` (on the grid), in canonical order: rows v' ascending,
+// then angular offsets d = -r .. min(r, n_theta - r - 1) ascending.
 //
 // Why ranges: in bucket order, the cells u'..u'' of one row are consecutive, so a row of
-// the window is one range [offsets[c0], offsets[c1 + 1]), or two where the offsets wrap
-// past n_theta. The d range has at most n_theta entries (it de-duplicates cells when
-// n_theta <= 2r), so the cells u + d span at most one multiple of n_theta: at most two
-// ranges per row, and visiting the first range before the second keeps d ascending.
-template <typename Fn>
-__device__ __forceinline__ void for_each_window_range(int64_t cell, const WindowGeom& g,
-                                                      const int64_t* __restrict__ offsets,
-                                                      Fn&& fn) {
+// the window is one range of sorted positions [offsets[c0], offsets[c1 + 1]), or two where
+// the offsets wrap past n_theta. The d range has at most n_theta entries (it de-duplicates
+// cells when n_theta <= 2r), so the cells u + d span at most one multiple of n_theta: at most
+// two ranges per row (parts 0 and 1), and visiting part 0 before part 1 keeps d ascending.
+struct WindowRows {
+  int64_t first_row;  // offsets index of the first row's cell u' = 0
+  int64_t n_rows;     // rows inside the grid, 1 .. 2r + 1
+  int64_t a;          // first column of each row
+  int64_t len;        // columns per row, 1 <= len <= n_theta
+  int64_t n_theta;
+
+  __device__ __forceinline__ bool wraps() const { return a + len > n_theta; }
+  // [*begin, *end) of part `part` (0, or 1 where the row wraps; else empty) of row i.
+  __device__ __forceinline__ void range(int64_t i, int part, const int64_t* __restrict__ offsets,
+                                        int64_t* begin, int64_t* end) const {
+    const int64_t row = first_row + i * n_theta;
+    if (part == 0) {
+      *begin = offsets[row + a];
+      *end = offsets[row + (wraps() ? n_theta : a + len)];
+    } else if (wraps()) {
+      *begin = offsets[row];
+      *end = offsets[row + a + len - n_theta];
+    } else {
+      *begin = *end = 0;
+    }
+  }
+};
+
+__device__ __forceinline__ WindowRows window_rows(int64_t cell, const WindowGeom& g) {
   const int64_t plane = g.n_h * g.n_theta;
   const int64_t f = cell / plane;
   const int64_t v = (cell / g.n_theta) % g.n_h;
   const int64_t u = cell % g.n_theta;
-  const int64_t d_lo = -g.r;
   const int64_t d_hi = g.r < g.n_theta - g.r - 1 ? g.r : g.n_theta - g.r - 1;
-  const int64_t len = d_hi - d_lo + 1;  // cells per row, 1 <= len <= n_theta
-  int64_t a = (u + d_lo) % g.n_theta;   // first cell of the row, floor-mod
+  int64_t a = (u - g.r) % g.n_theta;  // floor-mod
   if (a < 0) a += g.n_theta;
   const int64_t v_lo = v - g.r < 0 ? 0 : v - g.r;
   const int64_t v_hi = v + g.r > g.n_h - 1 ? g.n_h - 1 : v + g.r;
-  for (int64_t vv = v_lo; vv <= v_hi; ++vv) {
-    const int64_t row = (f * g.n_h + vv) * g.n_theta;
-    if (a + len <= g.n_theta) {
-      fn(offsets[row + a], offsets[row + a + len]);
-    } else {
-      fn(offsets[row + a], offsets[row + g.n_theta]);
-      fn(offsets[row], offsets[row + a + len - g.n_theta]);
+  return WindowRows{(f * g.n_h + v_lo) * g.n_theta, v_hi - v_lo + 1, a, d_hi + g.r + 1,
+                    g.n_theta};
+}
+
+// Calls fn(begin, end) for each contiguous range [begin, end) of SORTED positions that
+// makes up the window of `cell` (on the grid), in canonical order (WindowRows).
+template <typename Fn>
+__device__ __forceinline__ void for_each_window_range(int64_t cell, const WindowGeom& g,
+                                                      const int64_t* __restrict__ offsets,
+                                                      Fn&& fn) {
+  const WindowRows w = window_rows(cell, g);
+  for (int64_t i = 0; i < w.n_rows; ++i) {
+    for (int part = 0; part < (w.wraps() ? 2 : 1); ++part) {
+      int64_t begin, end;
+      w.range(i, part, offsets, &begin, &end);
+      fn(begin, end);
     }
   }
 }
@@ -207,31 +232,14 @@ __device__ __forceinline__ void group_for_each_candidate(
     const LaneGroup<L>& grp, int64_t cell, int64_t img, bool exclude_same_image,
     const WindowGeom& g, const int64_t* __restrict__ order, const int64_t* __restrict__ offsets,
     const int64_t* __restrict__ image_id, Fn&& fn) {
-  const int64_t plane = g.n_h * g.n_theta;
-  const int64_t f = cell / plane;
-  const int64_t v = (cell / g.n_theta) % g.n_h;
-  const int64_t u = cell % g.n_theta;
-  const int64_t d_hi = g.r < g.n_theta - g.r - 1 ? g.r : g.n_theta - g.r - 1;
-  const int64_t len = d_hi + g.r + 1;  // cells per row, 1 <= len <= n_theta
-  int64_t a = (u - g.r) % g.n_theta;   // first cell of the row, floor-mod
-  if (a < 0) a += g.n_theta;
-  const int64_t v_lo = v - g.r < 0 ? 0 : v - g.r;
-  const int64_t v_hi = v + g.r > g.n_h - 1 ? g.n_h - 1 : v + g.r;
-  const int64_t n_slots = 2 * (v_hi - v_lo + 1);  // slot 2i + part: row v_lo + i, part 0/1
-  const bool wraps = a + len > g.n_theta;
+  const WindowRows w = window_rows(cell, g);
+  const int64_t n_slots = 2 * w.n_rows;  // slot 2i + part: part `part` of row i
   for (int64_t s0 = 0; s0 < n_slots; s0 += L) {
     // Lane j: the bounds of slot s0 + j (empty where it does not exist).
     int64_t my_begin = 0, my_end = 0;
     const int64_t slot = s0 + grp.sub;
     if (slot < n_slots) {
-      const int64_t row = (f * g.n_h + v_lo + slot / 2) * g.n_theta;
-      if (slot % 2 == 0) {
-        my_begin = offsets[row + a];
-        my_end = offsets[row + (wraps ? g.n_theta : a + len)];
-      } else if (wraps) {
-        my_begin = offsets[row];
-        my_end = offsets[row + a + len - g.n_theta];
-      }
+      w.range(slot / 2, static_cast<int>(slot % 2), offsets, &my_begin, &my_end);
     }
     const int n_here = static_cast<int>(n_slots - s0 < L ? n_slots - s0 : L);
     for (int j = 0; j < n_here; ++j) {

@@ -115,13 +115,9 @@ __global__ void reduce_range_kernel(const scalar_t* __restrict__ points,
   if (any == 0u) return;  // no valid token in this warp (uniform)
   const int64_t f0 = __shfl_sync(0xffffffffu, f, __ffs(static_cast<int>(any)) - 1);
   if (__all_sync(0xffffffffu, !ok || f == f0)) {
-#pragma unroll
-    for (int m = kWarpSize / 2; m > 0; m >>= 1) {
-      const unsigned long long olo = __shfl_xor_sync(0xffffffffu, lo, m);
-      const unsigned long long ohi = __shfl_xor_sync(0xffffffffu, hi, m);
-      lo = olo < lo ? olo : lo;
-      hi = ohi > hi ? ohi : hi;
-    }
+    using u64 = unsigned long long;
+    lo = warp_reduce(lo, [](u64 x, u64 y) { return y < x ? y : x; });
+    hi = warp_reduce(hi, [](u64 x, u64 y) { return y > x ? y : x; });
     if (threadIdx.x % kWarpSize == 0) {
       atomicMin(enc + 2 * f0, lo);
       atomicMax(enc + 2 * f0 + 1, hi);
