@@ -6,7 +6,13 @@
 # Builds A and B in copies under /tmp (at the same time, half the cores each), runs TESTS
 # (default tests/test_cuda_backend.py) on B, then benchmarks/cuda_timing.py on A, B, A, B
 # (CUDA_TIMING_CONFIGS, default paper,4x,1M), and prints a table of the medians.
-#   TESTS, T_BUILD, T_TEST, T_TIMING  as in scripts/device_run.sh
+#   TESTS, T_BUILD, T_TEST, T_TIMING, SAN_TOOLS, T_SANITIZE  as in scripts/device_run.sh
+#   AB_SANITIZE=1     also run compute-sanitizer (SAN_TOOLS) on A and B while B's tests run
+#   AB_CONFIGS2       configs of the second A/B pair (default: those of the first)
+#   AB_AFTER="stages" then run scripts/device_run.sh with these stages (e.g. "bench") in the
+#                     faster tree: B where B's tests passed and its summed medians of
+#                     paper pipeline_ms + 4x fwd_ms + 4x bwd_ms are lower, else A; its
+#                     files land under $OUT/run as device_run.sh leaves them.
 # Files: $OUT/device_ab.tar.gz (logs, the four timing JSONs) and $OUT/ab_summary.txt.
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -42,13 +48,29 @@ for v in A B; do
 done
 wait
 for v in A B; do summary "build $v rc=$(cat "$LOG/build_$v.rc")"; done
+sanitize() {  # $1 = A or B: each tool over the sanitizer workload, in that tree
+    local tool
+    for tool in ${SAN_TOOLS:-memcheck racecheck}; do
+        (cd "/tmp/ab_$1" && PYTHONPATH=/tmp/ab_$1 timeout "${T_SANITIZE:-120}" \
+            compute-sanitizer --tool "$tool" --error-exitcode 9 $PY scripts/sanitize.py --ops \
+            > "$LOG/sanitize_${1}_$tool.log" 2>&1
+         echo "sanitize $1 $tool rc=$? $(grep -E 'ERROR SUMMARY' "$LOG/sanitize_${1}_$tool.log" \
+            | tail -1)" > "$LOG/sanitize_${1}_$tool.rc")
+    done
+}
+if [ "${AB_SANITIZE:-0}" = 1 ]; then sanitize A & sanitize B & fi
 # shellcheck disable=SC2086
 (cd /tmp/ab_B && PYTHONPATH=/tmp/ab_B timeout "${T_TEST:-400}" $PY -m pytest -q --tb=short \
     -p no:cacheprovider ${TESTS:-tests/test_cuda_backend.py} > "$LOG/tests_B.log" 2>&1)
-summary "tests B rc=$? $(tail -1 "$LOG/tests_B.log")"
+tests_rc=$?
+summary "tests B rc=$tests_rc $(tail -1 "$LOG/tests_B.log")"
+wait
+cat "$LOG"/sanitize_*.rc 2>/dev/null | tee -a "$OUT/ab_summary.txt"
 pack
+configs1=$CUDA_TIMING_CONFIGS
 for run in A1 B1 A2 B2; do
     v=${run:0:1}
+    [ "$run" = A2 ] && export CUDA_TIMING_CONFIGS=${AB_CONFIGS2:-$configs1}
     mkdir -p "$LOG/$run"
     (cd "/tmp/ab_$v" && PYTHONPATH=/tmp/ab_$v OUT=$LOG/$run timeout "${T_TIMING:-120}" \
         $PY benchmarks/cuda_timing.py > "$LOG/$run/timing.log" 2>&1)
@@ -73,3 +95,31 @@ for config in ("paper", "2x", "4x", "1M"):
             print(f"{config:8} {key:18} {cells}")
 EOF
 pack
+if [ -n "${AB_AFTER:-}" ]; then
+    winner=$($PY - "$LOG" "$tests_rc" <<'EOF'
+import json, statistics, sys
+from pathlib import Path
+log, tests_rc = Path(sys.argv[1]), int(sys.argv[2])
+def score(v):
+    vals = []
+    for r in (v + "1", v + "2"):
+        f = log / r / "timing_cuda.json"
+        if f.exists():
+            d = json.loads(f.read_text())
+            try:
+                vals.append(d["paper"]["pipeline_ms"] + d["4x"]["fwd_ms"] + d["4x"]["bwd_ms"])
+            except (KeyError, TypeError):
+                pass
+    return statistics.median(vals) if vals else float("inf")
+a, b = score("A"), score("B")
+print("B" if tests_rc == 0 and b < a else "A")
+print(f"score A {a:.4g} ms, B {b:.4g} ms, tests B rc={tests_rc}", file=sys.stderr)
+EOF
+)
+    after=$AB_AFTER
+    # B's tests cover B only; A's code is then untested in this call.
+    [ "$winner" = A ] && [ "$tests_rc" != 0 ] && after="test $after"
+    summary "after: $after in tree $winner"
+    # shellcheck disable=SC2086
+    OUT=$OUT bash "/tmp/ab_$winner/scripts/device_run.sh" $after
+fi
