@@ -6,16 +6,19 @@ Times bin + sort, attention fwd, bwd, fwd+bwd, the whole pipeline eagerly, throu
 public API, and replayed from a CUDA graph, and dense flash SDPA fwd+bwd on the same q, k, v;
 and the two forward kernels side by side (``fwd_warp_ms``: lane groups per (query, head);
 ``fwd_tiled_ms``: block per (cell, head) on tensor cores), forced with CROSSDEPTH_OPS_CUDA_FWD,
-and the two backward kernels likewise (``bwd_warp_ms``, ``bwd_tiled_ms``; CROSSDEPTH_OPS_CUDA_BWD).
+and the two backward kernels likewise (``bwd_warp_ms``, ``bwd_tiled_ms``; CROSSDEPTH_OPS_CUDA_BWD);
+below 1M also the warp kernels with the narrow lane choice (``fwd_warp_narrow_ms``,
+``bwd_warp_narrow_ms``; CROSSDEPTH_OPS_CUDA_LANES=narrow, a no-op in builds without the choice).
 At 1M only the attention kernels are timed. The JSON is rewritten after every config.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import statistics
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 import torch
 import torch.nn.functional as F
@@ -44,40 +47,61 @@ def bench(fn: Callable[[], object], iters: int = 200, warm: int = 20) -> float:
     return statistics.median(times)
 
 
-def time_fwd_kernels(q, k, v, geo, iters: int) -> dict:
-    """Median ms of the warp and the tiled forward kernel on the same inputs, and their
-    relative difference."""
+# Kernel variants timed side by side: name -> environment. "warp_narrow" is the warp kernel
+# with the narrow lane choice (CROSSDEPTH_OPS_CUDA_LANES=narrow; the same as "warp" in builds
+# without the wide lane groups).
+VARIANTS = {"warp": {}, "warp_narrow": {"CROSSDEPTH_OPS_CUDA_LANES": "narrow"}, "tiled": {}}
+
+
+@contextlib.contextmanager
+def env_set(env: dict[str, str]) -> Iterator[None]:
+    """The environment variables `env` set inside the block, restored after."""
+    old = {key: os.environ.get(key) for key in env}
+    os.environ.update(env)
+    try:
+        yield
+    finally:
+        for key, val in old.items():
+            if val is None:
+                del os.environ[key]
+            else:
+                os.environ[key] = val
+
+
+def time_fwd_kernels(q, k, v, geo, iters: int, narrow: bool = True) -> dict:
+    """Median ms of the forward kernel variants (VARIANTS; warp_narrow only with `narrow`)
+    on the same inputs, and the tiled kernel's relative difference to the warp kernel's."""
     r = {}
     outs = {}
-    for algo in ("warp", "tiled"):
-        os.environ["CROSSDEPTH_OPS_CUDA_FWD"] = algo
-        try:
-            outs[algo] = kernels.windowed_attention_fwd(q, k, v, *geo)[0]
-            r[f"fwd_{algo}_ms"] = bench(
-                lambda: kernels.windowed_attention_fwd(q, k, v, *geo), iters
-            )
-        finally:
-            del os.environ["CROSSDEPTH_OPS_CUDA_FWD"]
+    for name, env in VARIANTS.items():
+        if name == "warp_narrow" and not narrow:
+            continue
+        algo = name.split("_")[0]
+        with env_set({"CROSSDEPTH_OPS_CUDA_FWD": algo, **env}):
+            outs[name] = kernels.windowed_attention_fwd(q, k, v, *geo)[0]
+            r[f"fwd_{name}_ms"] = bench(lambda: kernels.windowed_attention_fwd(q, k, v, *geo),
+                                        iters)
     d = (outs["tiled"].float() - outs["warp"].float()).norm() / outs["warp"].float().norm()
     r["fwd_tiled_vs_warp_rel_diff"] = d.item()
     return r
 
 
-def time_bwd_kernels(q, k, v, geo, iters: int) -> dict:
-    """Median ms of the warp and the (experimental, opt-in) tiled backward on the same inputs,
-    and the largest relative difference of dq, dk, dv between them."""
+def time_bwd_kernels(q, k, v, geo, iters: int, narrow: bool = True) -> dict:
+    """Median ms of the backward kernel variants (VARIANTS, as time_fwd_kernels; the tiled one
+    is opt-in) on the same inputs, and the largest relative difference of dq, dk, dv between
+    the tiled and the warp kernel."""
     out, lse = kernels.windowed_attention_fwd(q, k, v, *geo)
     go = torch.randn_like(q)
     r, grads = {}, {}
-    for algo in ("warp", "tiled"):
-        os.environ["CROSSDEPTH_OPS_CUDA_BWD"] = algo
-        try:
-            grads[algo] = kernels.windowed_attention_bwd(go, q, k, v, out, lse, *geo)
-            r[f"bwd_{algo}_ms"] = bench(
+    for name, env in VARIANTS.items():
+        if name == "warp_narrow" and not narrow:
+            continue
+        algo = name.split("_")[0]
+        with env_set({"CROSSDEPTH_OPS_CUDA_BWD": algo, **env}):
+            grads[name] = kernels.windowed_attention_bwd(go, q, k, v, out, lse, *geo)
+            r[f"bwd_{name}_ms"] = bench(
                 lambda: kernels.windowed_attention_bwd(go, q, k, v, out, lse, *geo), iters
             )
-        finally:
-            del os.environ["CROSSDEPTH_OPS_CUDA_BWD"]
     r["bwd_tiled_vs_warp_rel_diff"] = max(
         ((t.float() - w.float()).norm() / w.float().norm()).item()
         for t, w in zip(grads["tiled"], grads["warp"], strict=True)
@@ -104,8 +128,9 @@ def time_config(config: str, iters: int, dev: torch.device) -> dict:
             True,
             DIM**-0.5,
         )
-        r = {"T": n, "kmax": int(grid.max_occupancy), **time_fwd_kernels(q, k, v, geo, iters)}
-        r |= time_bwd_kernels(q, k, v, geo, iters)
+        r = {"T": n, "kmax": int(grid.max_occupancy),
+             **time_fwd_kernels(q, k, v, geo, iters, narrow=False)}
+        r |= time_bwd_kernels(q, k, v, geo, iters, narrow=False)
         return r
     nbr_off, nbr_idx = cdo.window_neighbors(grid, backend="cuda")
     cnt = nbr_off.diff().float()
