@@ -8,7 +8,8 @@
 # (CUDA_TIMING_CONFIGS, default paper,4x,1M), and prints a table of the medians.
 #   TESTS, T_BUILD, T_TEST, T_TIMING, SAN_TOOLS, T_SANITIZE  as in scripts/device_run.sh
 #   AB_SANITIZE=1     also run compute-sanitizer (SAN_TOOLS) on A and B while B's tests run
-#   AB_CONFIGS2       configs of the second A/B pair (default: those of the first)
+#   AB_CONFIGS2       configs of the second A/B pair (default: those of the first; none:
+#                     no second pair)
 #   AB_AFTER="stages" then run scripts/device_run.sh with these stages (e.g. "bench") in the
 #                     faster tree: B where B's tests passed and its summed medians of
 #                     paper pipeline_ms + 4x fwd_ms + 4x bwd_ms are lower, else A; its
@@ -70,7 +71,10 @@ pack
 configs1=$CUDA_TIMING_CONFIGS
 for run in A1 B1 A2 B2; do
     v=${run:0:1}
-    [ "$run" = A2 ] && export CUDA_TIMING_CONFIGS=${AB_CONFIGS2:-$configs1}
+    if [ "$run" = A2 ]; then
+        [ "${AB_CONFIGS2:-}" = none ] && break
+        export CUDA_TIMING_CONFIGS=${AB_CONFIGS2:-$configs1}
+    fi
     mkdir -p "$LOG/$run"
     (cd "/tmp/ab_$v" && PYTHONPATH=/tmp/ab_$v OUT=$LOG/$run timeout "${T_TIMING:-120}" \
         $PY benchmarks/cuda_timing.py > "$LOG/$run/timing.log" 2>&1)
