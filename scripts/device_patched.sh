@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# One device call for a tree with kernel patches not yet merged: apply PATCHES (in order) to
+# this copy of the working tree, then build, run the CUDA tests with the sanitizers beside
+# them, the kernel timings and the report (scripts/device_run.sh stages and variables).
+#   PATCHES="scripts/patches/a.patch scripts/patches/b.patch" bash scripts/device_patched.sh
+# Files: $OUT/run (tests, timing, report; device_run.sh's layout) and $OUT/san/run
+# (sanitizer logs), $OUT/summary.txt and $OUT/san/summary.txt.
+set -uo pipefail
+cd "$(dirname "$0")/.."
+OUT=${OUT:-$PWD/benchmarks/out}
+mkdir -p "$OUT"
+for p in ${PATCHES:-}; do
+    if patch -p1 --no-backup-if-mismatch < "$p" >> "$OUT/patch.log" 2>&1; then
+        echo "applied $p" | tee -a "$OUT/summary.txt"
+    else
+        echo "patch FAILED: $p" | tee -a "$OUT/summary.txt"; cat "$OUT/patch.log"; exit 1
+    fi
+done
+bash scripts/device_run.sh build
+OUT=$OUT/san bash scripts/device_run.sh sanitize > /dev/null 2>&1 &
+bash scripts/device_run.sh test
+wait
+cat "$OUT/san/summary.txt"
+bash scripts/device_run.sh timing bench
