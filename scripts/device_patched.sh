@@ -4,7 +4,8 @@
 # them, the kernel timings and the report (scripts/device_run.sh stages and variables).
 #   PATCHES="scripts/patches/a.patch scripts/patches/b.patch" bash scripts/device_patched.sh
 # Files: $OUT/run (tests, timing, report; device_run.sh's layout) and $OUT/san/run
-# (sanitizer logs), $OUT/summary.txt and $OUT/san/summary.txt.
+# (sanitizer logs), $OUT/summary.txt and $OUT/san/summary.txt. AFTER_STAGES: the stages after
+# the tests (default: timing bench).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-$PWD/benchmarks/out}
@@ -21,4 +22,5 @@ OUT=$OUT/san bash scripts/device_run.sh sanitize > /dev/null 2>&1 &
 bash scripts/device_run.sh test
 wait
 cat "$OUT/san/summary.txt"
-bash scripts/device_run.sh timing bench
+# shellcheck disable=SC2086
+bash scripts/device_run.sh ${AFTER_STAGES:-timing bench}
