@@ -49,24 +49,22 @@ for v in A B; do
 done
 wait
 for v in A B; do summary "build $v rc=$(cat "$LOG/build_$v.rc")"; done
-sanitize() {  # $1 = A or B: each tool over the sanitizer workload, in that tree
-    local tool
-    for tool in ${SAN_TOOLS:-memcheck racecheck}; do
-        (cd "/tmp/ab_$1" && PYTHONPATH=/tmp/ab_$1 timeout "${T_SANITIZE:-120}" \
-            compute-sanitizer --tool "$tool" --error-exitcode 9 $PY scripts/sanitize.py --ops \
-            > "$LOG/sanitize_${1}_$tool.log" 2>&1
-         echo "sanitize $1 $tool rc=$? $(grep -E 'ERROR SUMMARY' "$LOG/sanitize_${1}_$tool.log" \
-            | tail -1)" > "$LOG/sanitize_${1}_$tool.rc")
+# The sanitizers: device_run.sh's stage in each tree (logs under $LOG/san_A/run, $LOG/san_B/run).
+if [ "${AB_SANITIZE:-0}" = 1 ]; then
+    for v in A B; do
+        OUT=$LOG/san_$v bash "/tmp/ab_$v/scripts/device_run.sh" sanitize > /dev/null 2>&1 &
     done
-}
-if [ "${AB_SANITIZE:-0}" = 1 ]; then sanitize A & sanitize B & fi
+fi
 # shellcheck disable=SC2086
 (cd /tmp/ab_B && PYTHONPATH=/tmp/ab_B timeout "${T_TEST:-400}" $PY -m pytest -q --tb=short \
     -p no:cacheprovider ${TESTS:-tests/test_cuda_backend.py} > "$LOG/tests_B.log" 2>&1)
 tests_rc=$?
 summary "tests B rc=$tests_rc $(tail -1 "$LOG/tests_B.log")"
 wait
-cat "$LOG"/sanitize_*.rc 2>/dev/null | tee -a "$OUT/ab_summary.txt"
+for v in A B; do
+    grep "^sanitize" "$LOG/san_$v/summary.txt" 2>/dev/null | sed "s/^/$v: /" \
+        | tee -a "$OUT/ab_summary.txt"
+done
 pack
 configs1=$CUDA_TIMING_CONFIGS
 for run in A1 B1 A2 B2; do
