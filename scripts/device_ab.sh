@@ -14,6 +14,7 @@
 #                     faster tree: B where B's tests passed and its summed medians of
 #                     paper pipeline_ms + 4x fwd_ms + 4x bwd_ms are lower, else A; its
 #                     files land under $OUT/run as device_run.sh leaves them.
+#   AB_RETEST_A=0     where A wins because B's tests failed, do not add A's tests to AB_AFTER
 # Files: $OUT/device_ab.tar.gz (logs, the four timing JSONs) and $OUT/ab_summary.txt.
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -87,7 +88,7 @@ runs = {r: json.loads((log / r / "timing_cuda.json").read_text())
         for r in ("A1", "B1", "A2", "B2") if (log / r / "timing_cuda.json").exists()}
 keys = ("grid_ms", "fwd_ms", "bwd_ms", "pipeline_ms", "pipeline_graph_ms", "sdpa_fwdbwd_ms",
         "fwd_warp_ms", "fwd_warp_narrow_ms", "fwd_tiled_ms", "bwd_warp_ms",
-        "bwd_warp_narrow_ms", "bwd_tiled_ms")
+        "bwd_warp_narrow_ms", "bwd_tiled_ms", "fwd_tiled_h1_ms", "bwd_tiled_h1_ms")
 print(f"{'config':8} {'metric':18} " + " ".join(f"{r:>9}" for r in runs))
 for config in ("paper", "2x", "4x", "1M"):
     for key in keys:
@@ -121,7 +122,7 @@ EOF
 )
     after=$AB_AFTER
     # B's tests cover B only; A's code is then untested in this call.
-    [ "$winner" = A ] && [ "$tests_rc" != 0 ] && after="test $after"
+    [ "$winner" = A ] && [ "$tests_rc" != 0 ] && [ "${AB_RETEST_A:-1}" = 1 ] && after="test $after"
     summary "after: $after in tree $winner"
     # shellcheck disable=SC2086
     OUT=$OUT bash "/tmp/ab_$winner/scripts/device_run.sh" $after
