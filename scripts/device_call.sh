@@ -14,18 +14,15 @@ limit=$1
 shift
 OUT=${OUT:?OUT must name the folder the device tool sends back}
 scratch=$(mktemp -d /tmp/device_call.XXXXXX)
-(
-    while sleep "${TAR_EVERY:-15}"; do
-        tar -czf "$OUT/partial.tgz" -C "$scratch" . 2> /dev/null && mv "$OUT/partial.tgz" "$OUT/all.tar.gz"
-    done
-) &
+# The scratch folder as $OUT/all.tar.gz, replaced whole (never a half-written tarball).
+snapshot() { tar -czf "$OUT/partial.tgz" -C "$scratch" . 2> /dev/null && mv "$OUT/partial.tgz" "$OUT/all.tar.gz"; }
+(while sleep "${TAR_EVERY:-15}"; do snapshot; done) &
 tarloop=$!
 OUT=$scratch timeout "$limit" "$@" > "$scratch/stdout.txt" 2>&1
 rc=$?
 kill "$tarloop" 2> /dev/null
 wait "$tarloop" 2> /dev/null
-tar -czf "$OUT/all.tar.gz" -C "$scratch" .
-rm -f "$OUT/partial.tgz"
+snapshot
 cp "$scratch/stdout.txt" "$OUT/"
 for f in summary.txt ab_summary.txt; do
     [ -f "$scratch/$f" ] && cp "$scratch/$f" "$OUT/$f" && cat "$scratch/$f"
