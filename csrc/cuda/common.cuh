@@ -68,6 +68,23 @@ __device__ __forceinline__ double exp_acc(double x) { return exp(x); }
 __device__ __forceinline__ float log_acc(float x) { return logf(x); }
 __device__ __forceinline__ double log_acc(double x) { return log(x); }
 
+// a / b for a >= 0, b > 0: in 32-bit arithmetic where both fit (the usual case; a 64-bit
+// division is a long software sequence on the GPU, and the attention kernels do several per
+// (token, head)), else in 64-bit.
+__device__ __forceinline__ int64_t div_nonneg(int64_t a, int64_t b) {
+  if (((a | b) >> 32) == 0) {
+    return static_cast<int64_t>(static_cast<uint32_t>(a) / static_cast<uint32_t>(b));
+  }
+  return a / b;
+}
+
+// a mod b in [0, b) for any a, b > 0 (floor-mod).
+__device__ __forceinline__ int64_t floor_mod(int64_t a, int64_t b) {
+  if (a >= 0) return a - div_nonneg(a, b) * b;
+  const int64_t m = -(a + 1);  // >= 0
+  return b - 1 - (m - div_nonneg(m, b) * b);
+}
+
 // Static description of the window: the grid's shape, the window radius r = (K_W-1)/2 and
 // the number of cells n_cells = n_frames * n_h * n_theta (offsets has n_cells + 1 entries).
 struct WindowGeom {
@@ -132,13 +149,13 @@ struct WindowRows {
 };
 
 __device__ __forceinline__ WindowRows window_rows(int64_t cell, const WindowGeom& g) {
-  const int64_t plane = g.n_h * g.n_theta;
-  const int64_t f = cell / plane;
-  const int64_t v = (cell / g.n_theta) % g.n_h;
-  const int64_t u = cell % g.n_theta;
+  // cell = (f * n_h + v) * n_theta + u
+  const int64_t fv = div_nonneg(cell, g.n_theta);
+  const int64_t f = div_nonneg(fv, g.n_h);
+  const int64_t v = fv - f * g.n_h;
+  const int64_t u = cell - fv * g.n_theta;
   const int64_t d_hi = g.r < g.n_theta - g.r - 1 ? g.r : g.n_theta - g.r - 1;
-  int64_t a = (u - g.r) % g.n_theta;  // floor-mod
-  if (a < 0) a += g.n_theta;
+  const int64_t a = floor_mod(u - g.r, g.n_theta);
   const int64_t v_lo = v - g.r < 0 ? 0 : v - g.r;
   const int64_t v_hi = v + g.r > g.n_h - 1 ? g.n_h - 1 : v + g.r;
   return WindowRows{(f * g.n_h + v_lo) * g.n_theta, v_hi - v_lo + 1, a, d_hi + g.r + 1,
@@ -239,7 +256,7 @@ __device__ __forceinline__ void group_for_each_candidate(
     int64_t my_begin = 0, my_end = 0;
     const int64_t slot = s0 + grp.sub;
     if (slot < n_slots) {
-      w.range(slot / 2, static_cast<int>(slot % 2), offsets, &my_begin, &my_end);
+      w.range(slot >> 1, static_cast<int>(slot & 1), offsets, &my_begin, &my_end);
     }
     const int n_here = static_cast<int>(n_slots - s0 < L ? n_slots - s0 : L);
     for (int j = 0; j < n_here; ++j) {

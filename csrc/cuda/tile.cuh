@@ -26,6 +26,11 @@ namespace tile {
 
 constexpr int kTileWarps = 4;
 constexpr int kTileThreads = kTileWarps * kWarpSize;
+// Blocks per SM the tiled forward's registers are budgeted for: 3 (up to 170 registers) for
+// C <= 96, 2 above. With the plain launch bound ptxas capped C = 48 at 128 registers and
+// spilled in the key loop (ncu: 52M local-memory requests per 1M-token forward, H100).
+template <int C>
+constexpr int kTileMinBlocks = C > 96 ? 2 : 3;
 constexpr int kRowsPerWarp = 16;
 constexpr int kKeyChunk = 64;
 constexpr int kMaxRanges = 64;  // 2 per window row: window <= 31

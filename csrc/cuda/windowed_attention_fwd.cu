@@ -51,8 +51,8 @@ __global__ void __launch_bounds__(kAttnThreads, kAttnMinBlocks)
   const int64_t w = (static_cast<int64_t>(blockIdx.x) * kAttnThreads + threadIdx.x) / L;
   if (w >= T * H) return;  // whole groups leave together: their shuffles stay complete
   const LaneGroup<L> grp;
-  const int64_t t = w / H;
-  const int64_t h = w % H;
+  const int64_t t = div_nonneg(w, H);
+  const int64_t h = w - t * H;
   const int64_t row = w * C;  // (t * H + h) * C
   const int64_t c0 = cell[t];
 

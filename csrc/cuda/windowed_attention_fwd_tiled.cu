@@ -41,7 +41,7 @@ using namespace tile;
 
 // Fragment layouts and the building blocks: see cuda/tile.cuh.
 template <typename scalar_t, int C>
-__global__ void __launch_bounds__(kTileThreads)
+__global__ void __launch_bounds__(kTileThreads, kTileMinBlocks<C>)
     attention_fwd_tiled_kernel(const scalar_t* __restrict__ q, const scalar_t* __restrict__ k,
                                const scalar_t* __restrict__ v,
                                const int64_t* __restrict__ image_id,
