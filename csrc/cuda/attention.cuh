@@ -50,7 +50,8 @@ constexpr int kBwdLaneChannels = 4;
 // register budget is set for (2: up to 128 registers; without it ptxas capped them at 64-80
 // and spilled, sm_90, nvcc 13.0).
 constexpr int kAttnThreads = 256;
-constexpr int kAttnMinBlocks = 2;
+template <typename scalar_t>
+constexpr int kAttnMinBlocks = sizeof(scalar_t) == 8 ? 1 : 2;  // float64: up to 255 registers
 
 // Second line of validation of the attention inputs (the Python boundary checks first).
 inline void check_attention_inputs(const at::Tensor& q, const at::Tensor& k,

@@ -14,6 +14,7 @@
 #include <cuda_runtime.h>
 
 #include <cstdint>
+#include <type_traits>
 
 namespace crossdepth_ops {
 namespace cuda {
@@ -279,6 +280,39 @@ __device__ __forceinline__ void group_for_each_candidate(
       }
     }
   }
+}
+
+// group_for_each_candidate two candidates at a time: calls step(std::integral_constant<int,
+// 2>{}, s) with s[0], s[1] the next two candidates in canonical order and, for an odd count,
+// step(std::integral_constant<int, 1>{}, s) with s[0] the last one. A pair gives the kernels
+// two independent chains of loads and reductions in flight instead of one. With Pairs false
+// every candidate is a step of one (for kernels whose registers would not hold two).
+template <bool Pairs, int L, typename Fn>
+__device__ __forceinline__ void group_for_each_candidate_pair(
+    const LaneGroup<L>& grp, int64_t cell, int64_t img, bool exclude_same_image,
+    const WindowGeom& g, const int64_t* __restrict__ order, const int64_t* __restrict__ offsets,
+    const int64_t* __restrict__ image_id, Fn&& step) {
+  int64_t pending[2] = {0, 0};
+  if constexpr (!Pairs) {
+    group_for_each_candidate(grp, cell, img, exclude_same_image, g, order, offsets, image_id,
+                             [&](int64_t s) {
+      pending[0] = s;
+      step(std::integral_constant<int, 1>{}, pending);
+    });
+    return;
+  }
+  bool held = false;
+  group_for_each_candidate(grp, cell, img, exclude_same_image, g, order, offsets, image_id,
+                           [&](int64_t s) {
+    if (held) {
+      pending[1] = s;
+      step(std::integral_constant<int, 2>{}, pending);
+    } else {
+      pending[0] = s;
+    }
+    held = !held;
+  });
+  if (held) step(std::integral_constant<int, 1>{}, pending);
 }
 
 }  // namespace cuda

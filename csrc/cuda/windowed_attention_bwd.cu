@@ -54,7 +54,7 @@ __global__ void __launch_bounds__(kAttnThreads)
 }
 
 template <typename scalar_t, int L, int E>
-__global__ void __launch_bounds__(kAttnThreads, kAttnMinBlocks)
+__global__ void __launch_bounds__(kAttnThreads, kAttnMinBlocks<scalar_t>)
     attention_bwd_kernel(const scalar_t* __restrict__ grad_out, const scalar_t* __restrict__ q,
                          const scalar_t* __restrict__ k, const scalar_t* __restrict__ v,
                          const typename AccType<scalar_t>::type* __restrict__ lse,
@@ -87,42 +87,49 @@ __global__ void __launch_bounds__(kAttnThreads, kAttnMinBlocks)
   if (on_grid(c0, g)) {
     const acc_t lse_x = lse[w];
     const acc_t delta_x = delta[w];
-    group_for_each_candidate(grp, c0, image_id[x], exclude_same_image, g, order, offsets,
-                             image_id, [&](int64_t y) {
-      const int64_t wy = y * H + h;
-      const int64_t yrow = wy * C;
-      const acc_t lse_y = lse[wy];
-      const acc_t delta_y = delta[wy];
-      acc_t qy[E], ky[E], doy[E];
+    // Two candidates per step where the registers hold them: at most 16 bytes of
+    // accumulation-type channels per lane.
+    constexpr bool kPairs = E * sizeof(acc_t) <= 16;
+    group_for_each_candidate_pair<kPairs>(grp, c0, image_id[x], exclude_same_image, g, order, offsets,
+                                  image_id, [&](auto count, const int64_t(&cand)[2]) {
+      constexpr int N = decltype(count)::value;  // 1 or 2 candidates in this step
+      acc_t qy[N][E], ky[N][E], doy[N][E];
       // Partial dot products of this lane: <q_x,k_y>, <dO_x,v_y>, <q_y,k_x>, <dO_y,v_x>.
-      acc_t s_xy = acc_t(0), dp_xy = acc_t(0), s_yx = acc_t(0), dp_yx = acc_t(0);
+      acc_t s_xy[N], dp_xy[N], s_yx[N], dp_yx[N], lse_y[N], delta_y[N];
 #pragma unroll
-      for (int e = 0; e < E; ++e) {
-        const int64_t c = grp.sub + e * L;
-        const bool in = c < C;
-        qy[e] = in ? static_cast<acc_t>(q[yrow + c]) : acc_t(0);
-        ky[e] = in ? static_cast<acc_t>(k[yrow + c]) : acc_t(0);
-        const acc_t vy = in ? static_cast<acc_t>(v[yrow + c]) : acc_t(0);
-        doy[e] = in ? static_cast<acc_t>(grad_out[yrow + c]) : acc_t(0);
-        s_xy += qx[e] * ky[e];
-        dp_xy += dox[e] * vy;
-        s_yx += qy[e] * kx[e];
-        dp_yx += doy[e] * vx[e];
+      for (int i = 0; i < N; ++i) {
+        const int64_t wy = cand[i] * H + h;
+        const int64_t yrow = wy * C;
+        lse_y[i] = lse[wy];
+        delta_y[i] = delta[wy];
+        s_xy[i] = dp_xy[i] = s_yx[i] = dp_yx[i] = acc_t(0);
+#pragma unroll
+        for (int e = 0; e < E; ++e) {
+          const int64_t c = grp.sub + e * L;
+          const bool in = c < C;
+          qy[i][e] = in ? static_cast<acc_t>(q[yrow + c]) : acc_t(0);
+          ky[i][e] = in ? static_cast<acc_t>(k[yrow + c]) : acc_t(0);
+          const acc_t vy = in ? static_cast<acc_t>(v[yrow + c]) : acc_t(0);
+          doy[i][e] = in ? static_cast<acc_t>(grad_out[yrow + c]) : acc_t(0);
+          s_xy[i] += qx[e] * ky[i][e];
+          dp_xy[i] += dox[e] * vy;
+          s_yx[i] += qy[i][e] * kx[e];
+          dp_yx[i] += doy[i][e] * vx[e];
+        }
       }
-      s_xy = grp.sum(s_xy);
-      dp_xy = grp.sum(dp_xy);
-      s_yx = grp.sum(s_yx);
-      dp_yx = grp.sum(dp_yx);
-      // x as the query of (x, y); lse_y is finite because x is a candidate of y.
-      const acc_t p_xy = exp_acc(s_xy * scale - lse_x);
-      const acc_t p_yx = exp_acc(s_yx * scale - lse_y);
-      const acc_t ds_xy = p_xy * (dp_xy - delta_x);
-      const acc_t ds_yx = p_yx * (dp_yx - delta_y);
 #pragma unroll
-      for (int e = 0; e < E; ++e) {
-        gq[e] += ds_xy * ky[e];
-        gk[e] += ds_yx * qy[e];
-        gv[e] += p_yx * doy[e];
+      for (int i = 0; i < N; ++i) {
+        // x as the query of (x, y); lse_y is finite because x is a candidate of y.
+        const acc_t p_xy = exp_acc(grp.sum(s_xy[i]) * scale - lse_x);
+        const acc_t p_yx = exp_acc(grp.sum(s_yx[i]) * scale - lse_y[i]);
+        const acc_t ds_xy = p_xy * (grp.sum(dp_xy[i]) - delta_x);
+        const acc_t ds_yx = p_yx * (grp.sum(dp_yx[i]) - delta_y[i]);
+#pragma unroll
+        for (int e = 0; e < E; ++e) {
+          gq[e] += ds_xy * ky[i][e];
+          gk[e] += ds_yx * qy[i][e];
+          gv[e] += p_yx * doy[i][e];
+        }
       }
     });
   }

@@ -38,7 +38,7 @@ namespace {
 
 // L lanes per (query, head), E channels per lane at most.
 template <typename scalar_t, int L, int E>
-__global__ void __launch_bounds__(kAttnThreads, kAttnMinBlocks)
+__global__ void __launch_bounds__(kAttnThreads, kAttnMinBlocks<scalar_t>)
     attention_fwd_kernel(const scalar_t* __restrict__ q, const scalar_t* __restrict__ k,
                          const scalar_t* __restrict__ v, const int64_t* __restrict__ cell,
                          const int64_t* __restrict__ image_id,
@@ -66,25 +66,43 @@ __global__ void __launch_bounds__(kAttnThreads, kAttnMinBlocks)
   acc_t m = -std::numeric_limits<acc_t>::infinity();
   acc_t l = acc_t(0);
   if (on_grid(c0, g)) {
-    group_for_each_candidate(grp, c0, image_id[t], exclude_same_image, g, order, offsets,
-                             image_id, [&](int64_t s) {
-      const int64_t krow = (s * H + h) * C;
-      acc_t dot = acc_t(0);
-      acc_t vv[E];
+    // Two candidates per step where the registers hold them: at most 32 bytes of
+    // accumulation-type channels per lane.
+    constexpr bool kPairs = E * sizeof(acc_t) <= 32;
+    group_for_each_candidate_pair<kPairs>(grp, c0, image_id[t], exclude_same_image, g, order, offsets,
+                                  image_id, [&](auto count, const int64_t(&cand)[2]) {
+      constexpr int N = decltype(count)::value;  // 1 or 2 candidates in this step
+      acc_t dot[N], vv[N][E];
 #pragma unroll
-      for (int e = 0; e < E; ++e) {
-        const int64_t c = grp.sub + e * L;
-        const bool in = c < C;
-        if (in) dot += qr[e] * static_cast<acc_t>(k[krow + c]);
-        vv[e] = in ? static_cast<acc_t>(v[krow + c]) : acc_t(0);
+      for (int i = 0; i < N; ++i) {
+        const int64_t krow = (cand[i] * H + h) * C;
+        dot[i] = acc_t(0);
+#pragma unroll
+        for (int e = 0; e < E; ++e) {
+          const int64_t c = grp.sub + e * L;
+          const bool in = c < C;
+          if (in) dot[i] += qr[e] * static_cast<acc_t>(k[krow + c]);
+          vv[i][e] = in ? static_cast<acc_t>(v[krow + c]) : acc_t(0);
+        }
       }
-      const acc_t score = grp.sum(dot) * scale;
-      const acc_t m_new = score > m ? score : m;
-      const acc_t corr = exp_acc(m - m_new);  // 0 at the first candidate
-      const acc_t p = exp_acc(score - m_new);
-      l = l * corr + p;
+      acc_t score[N];
+      acc_t m_new = m;
 #pragma unroll
-      for (int e = 0; e < E; ++e) acc[e] = acc[e] * corr + p * vv[e];
+      for (int i = 0; i < N; ++i) {
+        score[i] = grp.sum(dot[i]) * scale;
+        m_new = score[i] > m_new ? score[i] : m_new;
+      }
+      const acc_t corr = exp_acc(m - m_new);  // 0 at the first candidate
+      l *= corr;
+#pragma unroll
+      for (int e = 0; e < E; ++e) acc[e] *= corr;
+#pragma unroll
+      for (int i = 0; i < N; ++i) {
+        const acc_t p = exp_acc(score[i] - m_new);
+        l += p;
+#pragma unroll
+        for (int e = 0; e < E; ++e) acc[e] += p * vv[i][e];
+      }
       m = m_new;
     });
   }
