@@ -321,16 +321,21 @@ def test_attention_low_precision_within_twice_torch_eager(rig_grid, dtype):
         assert err <= 2e-2 and err <= 2 * base, f"{name}: {err:.2e} vs eager {base:.2e}"
 
 
+@pytest.mark.parametrize("lanes", ["auto", "narrow"])
 @pytest.mark.parametrize(
     ("dim", "heads"),
-    [(1, 3), (5, 2), (8, 1), (9, 3), (16, 5), (24, 2), (33, 1), (48, 3), (64, 2), (100, 1),
-     (128, 2), (129, 1), (200, 1), (256, 2)],
+    [(1, 3), (5, 2), (8, 1), (9, 3), (16, 5), (24, 2), (33, 1), (48, 3), (64, 2), (96, 1),
+     (100, 1), (128, 2), (129, 1), (200, 1), (256, 2)],
 )
-def test_attention_every_lane_group_matches_reference(dim, heads):
-    """The warp-level kernels' lane groups (L = 1 .. 32 lanes per (token, head), chosen from
-    C; odd head counts put several tokens in one warp) in float64 and float32 on dense cells
-    (more candidates per window range than lanes in a group), wrap-around and clipped rows,
-    and a grid narrower than the window (n_theta <= 2r: each cell once)."""
+def test_attention_every_lane_group_matches_reference(dim, heads, lanes, monkeypatch):
+    """The warp-level kernels' lane groups (L = 1 .. 32 lanes per (token, head) with E
+    channels each, chosen from C: the narrow or the wide E, CROSSDEPTH_OPS_CUDA_LANES=narrow
+    forcing the narrow one; odd head counts put several tokens in one warp) in float64 and
+    float32 on dense cells (more candidates per window range than lanes in a group),
+    wrap-around and clipped rows, and a grid narrower than the window (n_theta <= 2r: each
+    cell once)."""
+    if lanes == "narrow":
+        monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_LANES", "narrow")
     grids = (_dense_grid(900, 7, 3, 5, n_images=3, seed=dim),
              _dense_grid(400, 3, 2, 5, n_images=2, seed=dim + 1))
     for grid, (dtype, tol) in itertools.product(

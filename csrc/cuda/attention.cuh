@@ -4,6 +4,8 @@
 #include <ATen/core/Tensor.h>
 
 #include <cstdint>
+#include <cstdlib>
+#include <cstring>
 #include <type_traits>
 
 #include "cuda/common.cuh"
@@ -14,37 +16,65 @@ namespace cuda {
 // Lanes hold up to 8 channels each: C <= 8 * 32.
 constexpr int64_t kMaxHeadDim = 8 * kWarpSize;
 
+// Lanes that dispatch_lanes<kE> gives C channels: the smallest power of two L <= 32 with
+// L * kE >= C, or 0 where even 32 lanes of kE are too few.
+constexpr int lanes_for(int64_t C, int kE) {
+  for (int L = 1; L <= kWarpSize; L *= 2) {
+    if (L * kE >= C) return L;
+  }
+  return 0;
+}
+
 // Lane groups of the warp-level attention kernels: L lanes per (token, head), each holding
 // at most E channels. Calls fn(std::integral_constant<int, L>, std::integral_constant<int, E>)
-// with L the smallest power of two with L * kE >= C (at most 32) and E = kE, or, where even
-// 32 lanes of kE channels are too few (C > 32 * kE), L = 32 and E = 8.
+// with L = lanes_for(C, kE) and E = kE, or, where even 32 lanes of kE channels are too few
+// (C > 32 * kE), L = 32 and E = 8.
 template <int kE, typename Fn>
 void dispatch_lanes(int64_t C, Fn&& fn) {
   using std::integral_constant;
-  if (C <= kE) {
-    fn(integral_constant<int, 1>{}, integral_constant<int, kE>{});
-  } else if (C <= 2 * kE) {
-    fn(integral_constant<int, 2>{}, integral_constant<int, kE>{});
-  } else if (C <= 4 * kE) {
-    fn(integral_constant<int, 4>{}, integral_constant<int, kE>{});
-  } else if (C <= 8 * kE) {
-    fn(integral_constant<int, 8>{}, integral_constant<int, kE>{});
-  } else if (C <= 16 * kE) {
-    fn(integral_constant<int, 16>{}, integral_constant<int, kE>{});
-  } else if (C <= 32 * kE) {
-    fn(integral_constant<int, 32>{}, integral_constant<int, kE>{});
-  } else {
-    fn(integral_constant<int, 32>{}, integral_constant<int, 8>{});
+  switch (lanes_for(C, kE)) {
+    case 1: fn(integral_constant<int, 1>{}, integral_constant<int, kE>{}); break;
+    case 2: fn(integral_constant<int, 2>{}, integral_constant<int, kE>{}); break;
+    case 4: fn(integral_constant<int, 4>{}, integral_constant<int, kE>{}); break;
+    case 8: fn(integral_constant<int, 8>{}, integral_constant<int, kE>{}); break;
+    case 16: fn(integral_constant<int, 16>{}, integral_constant<int, kE>{}); break;
+    case 32: fn(integral_constant<int, 32>{}, integral_constant<int, kE>{}); break;
+    default: fn(integral_constant<int, 32>{}, integral_constant<int, 8>{}); break;
   }
 }
 
-// Channels per lane at most: the forward and D hold two arrays of them per lane, the
-// backward seven, so it takes fewer; float64 halves them (two registers per value).
+// dispatch_lanes<kE> or dispatch_lanes<kE2>, whichever wastes fewer channel slots L * E - C
+// (kE on a tie). The lanes of one warp serve 32 / L heads of one token (H >= 32 / L), which
+// all walk the same window: the walk's instructions are shared by the warp's heads, so
+// fewer lanes per head (a wider E) mean fewer walks per token. At C = 48: kE = 8 gives 8
+// lanes of 8 channels (16 of 64 slots idle, 4 heads per warp), kE2 = 12 gives 4 lanes of 12
+// (none idle, 8 heads per warp: one walk per token at H = 8).
+// CROSSDEPTH_OPS_CUDA_LANES=narrow forces kE (for benchmarks; read on every call).
+template <int kE, int kE2, typename Fn>
+void dispatch_lanes_best(int64_t C, Fn&& fn) {
+  const char* env = std::getenv("CROSSDEPTH_OPS_CUDA_LANES");
+  const bool narrow = env != nullptr && std::strcmp(env, "narrow") == 0;
+  const int l1 = lanes_for(C, kE), l2 = lanes_for(C, kE2);
+  if (!narrow && l2 != 0 && (l1 == 0 || l2 * kE2 < l1 * kE)) {
+    dispatch_lanes<kE2>(C, fn);
+  } else {
+    dispatch_lanes<kE>(C, fn);
+  }
+}
+
+// Channels per lane at most, the two choices of dispatch_lanes_best: the forward and D hold
+// two arrays of them per lane (three with two candidates per step), the backward seven
+// (ten), so it takes fewer; float64 halves them (two registers per value).
 template <typename scalar_t>
 constexpr int fwd_lane_channels() {
   return sizeof(scalar_t) == 8 ? 4 : 8;
 }
+template <typename scalar_t>
+constexpr int fwd_lane_channels_wide() {
+  return sizeof(scalar_t) == 8 ? 6 : 12;
+}
 constexpr int kBwdLaneChannels = 4;
+constexpr int kBwdLaneChannelsWide = 6;
 
 // Threads per block of the warp-level attention kernels, and the blocks per SM their
 // register budget is set for (2: up to 128 registers; without it ptxas capped them at 64-80

@@ -215,7 +215,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> windowed_attention_bwd_cuda(
   if (q.numel() == 0) return {dq, dk, dv};
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, q.scalar_type(),
                                   "windowed_attention_bwd_cuda", [&] {
-    dispatch_lanes<kBwdLaneChannels>(q.size(2), [&](auto lanes, auto e) {
+    dispatch_lanes_best<kBwdLaneChannels, kBwdLaneChannelsWide>(q.size(2), [&](auto lanes,
+                                                                             auto e) {
       launch_bwd<scalar_t, decltype(lanes)::value, decltype(e)::value>(
           go, qc, kc, vc, oc, lc, cells, img, ord, offs, g, exclude_same_image, scale, dq, dk,
           dv);

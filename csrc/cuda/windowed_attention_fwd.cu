@@ -66,9 +66,9 @@ __global__ void __launch_bounds__(kAttnThreads, kAttnMinBlocks<scalar_t>)
   acc_t m = -std::numeric_limits<acc_t>::infinity();
   acc_t l = acc_t(0);
   if (on_grid(c0, g)) {
-    // Two candidates per step where the registers hold them: at most 32 bytes of
+    // Two candidates per step where the registers hold them: at most 48 bytes of
     // accumulation-type channels per lane.
-    constexpr bool kPairs = E * sizeof(acc_t) <= 32;
+    constexpr bool kPairs = E * sizeof(acc_t) <= 48;
     group_for_each_candidate_pair<kPairs>(grp, c0, image_id[t], exclude_same_image, g, order, offsets,
                                   image_id, [&](auto count, const int64_t(&cand)[2]) {
       constexpr int N = decltype(count)::value;  // 1 or 2 candidates in this step
@@ -159,7 +159,8 @@ std::tuple<at::Tensor, at::Tensor> windowed_attention_fwd_cuda(
   if (T * H == 0) return {out, lse};
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, q.scalar_type(),
                                   "windowed_attention_fwd_cuda", [&] {
-    dispatch_lanes<fwd_lane_channels<scalar_t>()>(C, [&](auto lanes, auto e) {
+    dispatch_lanes_best<fwd_lane_channels<scalar_t>(), fwd_lane_channels_wide<scalar_t>()>(
+        C, [&](auto lanes, auto e) {
       launch_fwd<scalar_t, decltype(lanes)::value, decltype(e)::value>(
           qc, kc, vc, cells, img, ord, offs, g, exclude_same_image, scale, out, lse);
     });
