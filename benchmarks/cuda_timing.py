@@ -8,7 +8,9 @@ and the two forward kernels side by side (``fwd_warp_ms``: lane groups per (quer
 ``fwd_tiled_ms``: block per (cell, head) on tensor cores), forced with CROSSDEPTH_OPS_CUDA_FWD,
 and the two backward kernels likewise (``bwd_warp_ms``, ``bwd_tiled_ms``; CROSSDEPTH_OPS_CUDA_BWD);
 below 1M also the warp kernels with the narrow lane choice (``fwd_warp_narrow_ms``,
-``bwd_warp_narrow_ms``; CROSSDEPTH_OPS_CUDA_LANES=narrow, a no-op in builds without the choice).
+``bwd_warp_narrow_ms``; CROSSDEPTH_OPS_CUDA_LANES=narrow, a no-op in builds without the choice),
+and the tiled kernels with one head per block (``fwd_tiled_h1_ms``, ``bwd_tiled_h1_ms``;
+CROSSDEPTH_OPS_CUDA_TILED_HEADS=1).
 At 1M only the attention kernels are timed. The JSON is rewritten after every config.
 """
 
@@ -49,8 +51,14 @@ def bench(fn: Callable[[], object], iters: int = 200, warm: int = 20) -> float:
 
 # Kernel variants timed side by side: name -> environment. "warp_narrow" is the warp kernel
 # with the narrow lane choice (CROSSDEPTH_OPS_CUDA_LANES=narrow; the same as "warp" in builds
-# without the wide lane groups).
-VARIANTS = {"warp": {}, "warp_narrow": {"CROSSDEPTH_OPS_CUDA_LANES": "narrow"}, "tiled": {}}
+# without the wide lane groups); "tiled_h1" the tiled kernels with one head per block
+# (CROSSDEPTH_OPS_CUDA_TILED_HEADS=1, the block layout before change 6).
+VARIANTS = {
+    "warp": {},
+    "warp_narrow": {"CROSSDEPTH_OPS_CUDA_LANES": "narrow"},
+    "tiled": {},
+    "tiled_h1": {"CROSSDEPTH_OPS_CUDA_TILED_HEADS": "1"},
+}
 
 
 @contextlib.contextmanager

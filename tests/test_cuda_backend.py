@@ -665,6 +665,27 @@ def test_tiled_forward_dense_cells(n, n_theta, n_h, window, dim, heads):
     _check_tiled(op, no_excl, heads, dim, torch.bfloat16, n + 1)
 
 
+@pytest.mark.parametrize(
+    ("n", "n_theta", "n_h", "dim", "heads"),
+    [(3000, 16, 4, 48, 8), (2500, 12, 3, 48, 3), (400, 10, 4, 48, 5), (1500, 9, 2, 128, 3)],
+)
+def test_tiled_forward_heads_per_block(monkeypatch, n, n_theta, n_h, dim, heads):
+    """Every heads-per-block layout (CROSSDEPTH_OPS_CUDA_TILED_HEADS=1|2|4, partial head groups
+    included) gives bit-identical out and lse, and the automatic choice matches the reference."""
+    op = _tiled_or_skip()
+    grid = _dense_grid(n, n_theta, n_h, 5, n_images=3, seed=n + heads)
+    q, k, v = _qkv(grid.n_tokens, heads, dim, torch.bfloat16, n)
+    results = {}
+    for g in ("1", "2", "4"):
+        monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_HEADS", g)
+        results[g] = op(q, k, v, *grid_args(grid), dim**-0.5)
+    for g in ("2", "4"):
+        for a, b in zip(results[g], results["1"], strict=True):
+            assert torch.equal(a, b), f"{g} heads per block differ from 1"
+    monkeypatch.delenv("CROSSDEPTH_OPS_CUDA_TILED_HEADS")
+    _check_tiled(op, grid, heads, dim, torch.bfloat16, n)
+
+
 def _assert_tiled_like_warp(names, tiled, warp, ref) -> None:
     """Each tiled result within 2e-2 of the reference and within twice the warp kernel's error
     (+1e-3)."""
@@ -748,6 +769,40 @@ def test_tiled_backward_dense_cells(n, n_theta, n_h, window, dim, heads):
         _check_tiled_bwd(
             op, grid, heads, dim, dtype, n, lambda q, k, v, go: _dense_lowp_grads(q, k, v, mask, go)
         )
+
+
+@pytest.mark.parametrize(
+    ("n", "n_theta", "n_h", "dim", "heads"),
+    [(2500, 16, 4, 48, 8), (400, 10, 4, 48, 5), (1200, 12, 3, 64, 3), (300, 6, 2, 16, 2)],
+)
+def test_tiled_backward_heads_per_block(monkeypatch, n, n_theta, n_h, dim, heads):
+    """Every heads-per-block layout of both backward passes (CROSSDEPTH_OPS_CUDA_TILED_HEADS=
+    1|2|4, partial head groups included) gives bit-identical dq, dk, dv, and the automatic
+    choice matches the reference."""
+    op = _tiled_bwd_or_skip()
+    grid = _dense_grid(n, n_theta, n_h, 5, n_images=3, seed=n + 3 * heads)
+    q, k, v = _qkv(grid.n_tokens, heads, dim, torch.bfloat16, n + 1)
+    go = torch.randn_like(q)
+    scale = dim**-0.5
+    out, lse = cuda_backend.windowed_attention_fwd(q, k, v, *grid_args(grid), scale)
+    results = {}
+    for g in ("1", "2", "4"):
+        monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_HEADS", g)
+        results[g] = op(go, q, k, v, out, lse, *grid_args(grid), scale)
+    for g in ("2", "4"):
+        for name, a, b in zip(("dq", "dk", "dv"), results[g], results["1"], strict=True):
+            assert torch.equal(a, b), f"{name}: {g} heads per block differ from 1"
+    monkeypatch.delenv("CROSSDEPTH_OPS_CUDA_TILED_HEADS")
+    mask = _dense_mask(grid)
+    _check_tiled_bwd(
+        op,
+        grid,
+        heads,
+        dim,
+        torch.bfloat16,
+        n + 1,
+        lambda q, k, v, go: _dense_lowp_grads(q, k, v, mask, go),
+    )
 
 
 @pytest.mark.parametrize("dtype", LOW)

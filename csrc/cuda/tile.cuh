@@ -151,6 +151,30 @@ __device__ __forceinline__ RowTokens row_tokens(int64_t w0, int64_t end, bool ac
   return rt;
 }
 
+// A block's work units with G heads per block: (16-row tile, head) pairs of the cell's rows
+// [qb, qe), head fastest, one per warp per pass (kTileWarps per pass).
+__device__ __forceinline__ int64_t tile_units(int64_t qb, int64_t qe, int n_heads) {
+  return ((qe - qb + kRowsPerWarp - 1) / kRowsPerWarp) * n_heads;
+}
+
+// Unit u0 + warp of a pass: whether the warp has one (warp-uniform), its head's index in the
+// block (hh, 0 when inactive) and its first row's sorted position w0.
+struct TileUnit {
+  bool active;
+  int hh;
+  int64_t w0;
+};
+
+__device__ __forceinline__ TileUnit tile_unit(int64_t u0, int warp, int64_t n_units,
+                                              int n_heads, int64_t qb) {
+  const int64_t unit = u0 + warp;
+  TileUnit t;
+  t.active = unit < n_units;
+  t.hh = t.active ? static_cast<int>(unit % n_heads) : 0;
+  t.w0 = qb + (t.active ? unit / n_heads : 0) * kRowsPerWarp;
+  return t;
+}
+
 // A fragments of the rows x[(tok * H + h) * C + :] (zeros for rows that are not ok).
 template <typename scalar_t, int C>
 __device__ __forceinline__ void load_a(const scalar_t* __restrict__ x, const RowTokens& rt,
@@ -181,26 +205,32 @@ __device__ __forceinline__ int64_t stage_chunk_token(int tid, int64_t k0, int64_
   return s;
 }
 
-// The whole block: rows (s * H + h) * C of y1 and y2 of the chunk's tokens sTok into sY1 and
-// sY2 (stride kLd<C>), as 16-byte vectors; zeros for positions past the window.
-template <typename scalar_t, int C>
+// The whole block: for heads h0 .. h0 + n_heads - 1 (n_heads <= G), rows (s * H + h) * C of y1
+// and y2 of the chunk's tokens sTok into sY1 and sY2, head-major ([G][kKeyChunk][kLd<C>]), as
+// 16-byte vectors; zeros past the window. One key's heads are adjacent in memory, so a key's
+// G * C elements load as one contiguous run.
+template <typename scalar_t, int C, int G>
 __device__ __forceinline__ void stage_chunk_rows(const int64_t* sTok,
                                                  const scalar_t* __restrict__ y1,
                                                  const scalar_t* __restrict__ y2, int64_t H,
-                                                 int64_t h, scalar_t* sY1, scalar_t* sY2) {
+                                                 int64_t h0, int n_heads, scalar_t* sY1,
+                                                 scalar_t* sY2) {
   constexpr int VPR = C / 8;  // 16-byte vectors per row
-  for (int i = threadIdx.x; i < kKeyChunk * VPR; i += kTileThreads) {
-    const int key = i / VPR;
+  constexpr int VPK = G * VPR;  // per key
+  for (int i = threadIdx.x; i < kKeyChunk * VPK; i += kTileThreads) {
+    const int key = i / VPK;
+    const int hh = (i % VPK) / VPR;
     const int vec = i % VPR;
     const int64_t s = sTok[key];
     uint4 u1 = make_uint4(0u, 0u, 0u, 0u), u2 = make_uint4(0u, 0u, 0u, 0u);
-    if (s >= 0) {
-      const int64_t base = (s * H + h) * C + vec * 8;
+    if (s >= 0 && hh < n_heads) {
+      const int64_t base = (s * H + h0 + hh) * C + vec * 8;
       u1 = *reinterpret_cast<const uint4*>(y1 + base);
       u2 = *reinterpret_cast<const uint4*>(y2 + base);
     }
-    *reinterpret_cast<uint4*>(sY1 + key * kLd<C> + vec * 8) = u1;
-    *reinterpret_cast<uint4*>(sY2 + key * kLd<C> + vec * 8) = u2;
+    const int dst = (hh * kKeyChunk + key) * kLd<C> + vec * 8;
+    *reinterpret_cast<uint4*>(sY1 + dst) = u1;
+    *reinterpret_cast<uint4*>(sY2 + dst) = u2;
   }
 }
 
@@ -368,6 +398,61 @@ inline bool use_tiled(const char* env, const at::Tensor& q, int64_t window, int6
                       int64_t max_dim) {
   if (env_is(env, "warp") || !tiled_supported(q, window, n_cells, max_dim)) return false;
   return env_is(env, "tiled") || large_windows(q, window, n_cells);
+}
+
+// Dynamic shared memory of a tiled kernel with `heads` heads per block: two staged chunks
+// (K and V in the forward and the dQ pass, Q and dO in the dK/dV pass).
+template <int C>
+constexpr size_t tiled_smem_bytes(int heads) {
+  return static_cast<size_t>(2) * heads * kKeyChunk * kLd<C> * 2;  // 16-bit elements
+}
+
+// Lets `kernel` launch with `bytes` of dynamic shared memory: above the default 48 KB a kernel
+// must opt in, once per device (`done`: a bit per device, one variable per kernel; devices
+// past 63 opt in on every call).
+template <typename Kernel>
+inline void allow_dynamic_smem(Kernel kernel, size_t bytes, int device,
+                               std::atomic<uint64_t>& done) {
+  if (bytes <= 48 * 1024) return;
+  const uint64_t bit = device >= 0 && device < 64 ? uint64_t{1} << device : 0;
+  if (bit != 0 && (done.load(std::memory_order_relaxed) & bit) != 0) return;
+  C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize,
+                                      static_cast<int>(bytes)));
+  done.fetch_or(bit, std::memory_order_relaxed);
+}
+
+// Heads per block G (1, 2 or 4) of the tiled kernels (forward and both backward passes). A
+// block's 4 warps take (16-row tile, head) units; with G heads a cell of up to 64 / G tokens
+// keeps all 4 warps busy and stages each chunk's tokens once for G heads instead of once per
+// head. G is set from the mean occupancy T / n_cells (host values, no sync): 4 when a cell's
+// tokens fit one tile, 2 for two, else 1; no more than H needs, and at most 2 for C > 64
+// (shared memory). The result does not depend on G (same chunks, same order, same arithmetic
+// per row and head). CROSSDEPTH_OPS_CUDA_TILED_HEADS=1|2|4 forces one (tests, benchmarks;
+// read on every call).
+inline int tiled_heads_per_block(int64_t T, int64_t H, int64_t C, int64_t n_cells) {
+  int heads = 1;
+  const char* env = std::getenv("CROSSDEPTH_OPS_CUDA_TILED_HEADS");
+  if (env != nullptr && (std::strcmp(env, "1") == 0 || std::strcmp(env, "2") == 0 ||
+                         std::strcmp(env, "4") == 0)) {
+    heads = env[0] - '0';
+  } else if (n_cells > 0) {
+    const int64_t tiles = (T + n_cells * kRowsPerWarp - 1) / (n_cells * kRowsPerWarp);
+    heads = tiles <= 1 ? 4 : tiles == 2 ? 2 : 1;
+    while (heads > 1 && heads / 2 >= H) heads /= 2;  // no block of mostly absent heads
+  }
+  if (C > 64 && heads > 2) heads = 2;
+  return heads;
+}
+
+// Calls fn(std::integral_constant<int, G>) for the tiled kernels' heads per block G
+// (tiled_heads_per_block) on T tokens of H heads of dim C over n_cells cells.
+template <typename Fn>
+void dispatch_tile_heads(int64_t T, int64_t H, int64_t C, int64_t n_cells, Fn&& fn) {
+  switch (tiled_heads_per_block(T, H, C, n_cells)) {
+    case 4: return fn(std::integral_constant<int, 4>{});
+    case 2: return fn(std::integral_constant<int, 2>{});
+    default: return fn(std::integral_constant<int, 1>{});
+  }
 }
 
 // The raw tiled ops' error where tiled_supported says no.

@@ -8,8 +8,10 @@
 // Returns dq, dk, dv (T, H, C) q.dtype; 0 for invalid tokens and tokens without candidates.
 //
 // Two launches of one tile kernel after D = rowsum(dO * O) (attention_delta), each with one
-// block of 4 warps per (cell, head), walking the cell's window in chunks of 64 tokens staged
-// in shared memory, like the tiled forward:
+// block of 4 warps per (cell, group of G heads; G as the tiled forward's,
+// tile::tiled_heads_per_block), each warp on one (16-row tile, head) unit, walking the cell's
+// window in chunks of 64 tokens staged in shared memory (tokens once for the G heads), like
+// the tiled forward:
 //   dQ pass:     rows = the cell's tokens as queries, chunk = window tokens as keys (K, V):
 //                S = Q K^T, dP = dO V^T, P = exp(scale S - lse_row), dS = P (dP - D_row),
 //                dQ += dS K.
@@ -26,6 +28,7 @@
 #include <ATen/ATen.h>
 #include <c10/cuda/CUDAGuard.h>
 
+#include <atomic>
 #include <cstdint>
 #include <limits>
 #include <type_traits>
@@ -43,7 +46,7 @@ using namespace tile;
 
 // KV = false: the dQ pass (x1 = q, x2 = dO for rows; y1 = k, y2 = v staged; row stats).
 // KV = true:  the dK/dV pass (x1 = k, x2 = v for rows; y1 = q, y2 = dO staged; column stats).
-template <typename scalar_t, int C, bool KV>
+template <typename scalar_t, int C, bool KV, int G>
 __global__ void __launch_bounds__(kTileThreads)
     attention_bwd_tiled_kernel(const scalar_t* __restrict__ x1, const scalar_t* __restrict__ x2,
                                const scalar_t* __restrict__ y1, const scalar_t* __restrict__ y2,
@@ -57,20 +60,24 @@ __global__ void __launch_bounds__(kTileThreads)
   constexpr int NT = C / 8;
   constexpr int NS = kKeyChunk / 8;
   constexpr float kLog2e = 1.4426950408889634f;
+  constexpr int kHeadTile = kKeyChunk * kLd<C>;  // elements of one head's staged chunk
   const float scale_log2 = scale * kLog2e;
 
-  __shared__ alignas(16) scalar_t sY1[kKeyChunk * kLd<C>];
-  __shared__ alignas(16) scalar_t sY2[kKeyChunk * kLd<C>];
+  // sY1[G][kKeyChunk][kLd<C>], then sY2 likewise (dynamic: more than 48 KB for G = 4).
+  extern __shared__ __align__(16) unsigned char tiled_smem[];
+  scalar_t* const sY1 = reinterpret_cast<scalar_t*>(tiled_smem);
+  scalar_t* const sY2 = sY1 + G * kHeadTile;
   __shared__ int64_t sTok[kKeyChunk];
   __shared__ int64_t sImg[kKeyChunk];
-  __shared__ float sLse[kKeyChunk];  // KV: lse of the chunk's queries, in the exp2 domain
-  __shared__ float sD[kKeyChunk];    // KV: D of the chunk's queries
+  __shared__ float sLse[G][kKeyChunk];  // KV: lse of the chunk's queries, in the exp2 domain
+  __shared__ float sD[G][kKeyChunk];    // KV: D of the chunk's queries
   __shared__ int64_t sBegin[kMaxRanges];
   __shared__ int64_t sStart[kMaxRanges + 1];
   __shared__ int sRanges;
 
   const int64_t c = blockIdx.x;
-  const int64_t h = blockIdx.y;
+  const int64_t h0 = static_cast<int64_t>(blockIdx.y) * G;  // the block's first head
+  const int n_heads = static_cast<int>(H - h0 < G ? H - h0 : G);
   const int tid = threadIdx.x;
   const int warp = tid / kWarpSize;
   const int lane = tid % kWarpSize;
@@ -78,7 +85,9 @@ __global__ void __launch_bounds__(kTileThreads)
   const int tig = lane & 3;
 
   if (c == g.n_cells) {  // tokens off the grid: zero gradients
-    zero_off_grid<scalar_t, C>(offsets, order, g.n_cells, T, H, h, g1, g2, nullptr);
+    for (int hh = 0; hh < n_heads; ++hh) {
+      zero_off_grid<scalar_t, C>(offsets, order, g.n_cells, T, H, h0 + hh, g1, g2, nullptr);
+    }
     return;
   }
   const int64_t qb = offsets[c];
@@ -88,10 +97,16 @@ __global__ void __launch_bounds__(kTileThreads)
   __syncthreads();
   const int64_t n_cols = sStart[sRanges];
 
-  for (int64_t r0 = qb; r0 < qe; r0 += kTileWarps * kRowsPerWarp) {
-    const int64_t w0 = r0 + warp * kRowsPerWarp;
-    const bool active = w0 < qe;  // warp-uniform
-    const RowTokens rt = row_tokens(w0, qe, active, gid, order, image_id);
+  // Work units: (16-row tile, head) pairs (tile_units), one per warp per pass.
+  const int64_t n_units = tile_units(qb, qe, n_heads);
+  for (int64_t u0 = 0; u0 < n_units; u0 += kTileWarps) {
+    const TileUnit u = tile_unit(u0, warp, n_units, n_heads, qb);
+    const bool active = u.active;  // warp-uniform
+    const int hh = u.hh;
+    const int64_t h = h0 + hh;
+    const scalar_t* const sY1h = sY1 + hh * kHeadTile;
+    const scalar_t* const sY2h = sY2 + hh * kHeadTile;
+    const RowTokens rt = row_tokens(u.w0, qe, active, gid, order, image_id);
     float rlse[2] = {0.0f, 0.0f}, rd[2] = {0.0f, 0.0f};
     if (!KV) {
 #pragma unroll
@@ -118,20 +133,22 @@ __global__ void __launch_bounds__(kTileThreads)
         const int64_t s =
             stage_chunk_token(tid, k0, n_cols, order, image_id, sBegin, sStart, sTok, sImg);
         if (KV) {
-          // a finite lse wherever a pair is unmasked (symmetry); 0 keeps masked lanes finite
-          const float l = s >= 0 ? lse[s * H + h] : 0.0f;
-          sLse[tid] = l == -std::numeric_limits<float>::infinity() ? 0.0f : l * kLog2e;
-          sD[tid] = s >= 0 ? delta[s * H + h] : 0.0f;
+          for (int j = 0; j < n_heads; ++j) {
+            // a finite lse wherever a pair is unmasked (symmetry); 0 keeps masked lanes finite
+            const float l = s >= 0 ? lse[s * H + h0 + j] : 0.0f;
+            sLse[j][tid] = l == -std::numeric_limits<float>::infinity() ? 0.0f : l * kLog2e;
+            sD[j][tid] = s >= 0 ? delta[s * H + h0 + j] : 0.0f;
+          }
         }
       }
       __syncthreads();
-      stage_chunk_rows<scalar_t, C>(sTok, y1, y2, H, h, sY1, sY2);
+      stage_chunk_rows<scalar_t, C, G>(sTok, y1, y2, H, h0, n_heads, sY1, sY2);
       __syncthreads();
       if (!active) continue;
 
       float sc[NS][4], dp[NS][4];
-      mma_rows_t<scalar_t, C>(a1, sY1, gid, tig, sc);
-      mma_rows_t<scalar_t, C>(a2, sY2, gid, tig, dp);
+      mma_rows_t<scalar_t, C>(a1, sY1h, gid, tig, sc);
+      mma_rows_t<scalar_t, C>(a2, sY2h, gid, tig, dp);
       // P and dS (sc becomes P, dp becomes dS); masked pairs give exactly 0.
 #pragma unroll
       for (int nt = 0; nt < NS; ++nt) {
@@ -141,34 +158,37 @@ __global__ void __launch_bounds__(kTileThreads)
           const int key = nt * 8 + 2 * tig + (e & 1);
           const bool ok =
               rt.ok[r] && sTok[key] >= 0 && !(exclude_same_image && sImg[key] == rt.img[r]);
-          const float l2 = KV ? sLse[key] : rlse[r];
-          const float d = KV ? sD[key] : rd[r];
+          const float l2 = KV ? sLse[hh][key] : rlse[r];
+          const float d = KV ? sD[hh][key] : rd[r];
           const float p = ok ? exp2f(sc[nt][e] * scale_log2 - l2) : 0.0f;
           sc[nt][e] = p;
           dp[nt][e] = p * (dp[nt][e] - d);
         }
       }
       // acc1 += dS Y1 (dQ += dS K, or dK += dS' Q); KV: acc2 += P Y2 (dV += P' dO).
-      mma_p_rows<scalar_t, C>(dp, sY1, gid, tig, acc1);
-      if (KV) mma_p_rows<scalar_t, C>(sc, sY2, gid, tig, acc2);
+      mma_p_rows<scalar_t, C>(dp, sY1h, gid, tig, acc1);
+      if (KV) mma_p_rows<scalar_t, C>(sc, sY2h, gid, tig, acc2);
     }
     if (!active) continue;
-    const float scaled[2] = {scale, scale}, unit[2] = {1.0f, 1.0f};
+    const float scaled[2] = {scale, scale}, ones[2] = {1.0f, 1.0f};
     store_rows<scalar_t, C>(g1, rt, H, h, tig, acc1, scaled);
-    if (KV) store_rows<scalar_t, C>(g2, rt, H, h, tig, acc2, unit);
+    if (KV) store_rows<scalar_t, C>(g2, rt, H, h, tig, acc2, ones);
   }
 }
 
-template <typename scalar_t, int C, bool KV>
+template <typename scalar_t, int C, bool KV, int G>
 void launch_pass(const at::Tensor& x1, const at::Tensor& x2, const at::Tensor& y1,
                  const at::Tensor& y2, const at::Tensor& lse, const at::Tensor& delta,
                  const at::Tensor& image_id, const at::Tensor& order, const at::Tensor& offsets,
                  const WindowGeom& g, bool exclude_same_image, double scale, at::Tensor& g1,
                  at::Tensor* g2) {
   const int64_t T = x1.size(0), H = x1.size(1);
-  const dim3 grid(static_cast<unsigned>(g.n_cells + 1), static_cast<unsigned>(H));
-  attention_bwd_tiled_kernel<scalar_t, C, KV>
-      <<<grid, kTileThreads, 0, at::cuda::getCurrentCUDAStream()>>>(
+  const dim3 grid(static_cast<unsigned>(g.n_cells + 1), static_cast<unsigned>((H + G - 1) / G));
+  const auto kernel = attention_bwd_tiled_kernel<scalar_t, C, KV, G>;
+  const size_t smem = tiled_smem_bytes<C>(G);
+  static std::atomic<uint64_t> smem_opted{0};
+  allow_dynamic_smem(kernel, smem, x1.get_device(), smem_opted);
+  kernel<<<grid, kTileThreads, smem, at::cuda::getCurrentCUDAStream()>>>(
           x1.data_ptr<scalar_t>(), x2.data_ptr<scalar_t>(), y1.data_ptr<scalar_t>(),
           y2.data_ptr<scalar_t>(), lse.data_ptr<float>(), delta.data_ptr<float>(),
           image_id.data_ptr<int64_t>(), order.data_ptr<int64_t>(), offsets.data_ptr<int64_t>(),
@@ -202,10 +222,13 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> attention_bwd_tiled(
     using scalar_t = typename decltype(tag)::type;
     dispatch_tile_dim<kBwdMaxDim>(q.size(2), [&](auto cc) {
       constexpr int C = decltype(cc)::value;
-      launch_pass<scalar_t, C, false>(qc, go, kc, vc, lc, delta, img, ord, offs, g,
-                                      exclude_same_image, scale, dq, nullptr);
-      launch_pass<scalar_t, C, true>(kc, vc, qc, go, lc, delta, img, ord, offs, g,
-                                     exclude_same_image, scale, dk, &dv);
+      dispatch_tile_heads(q.size(0), q.size(1), C, g.n_cells, [&](auto heads) {
+        constexpr int G = decltype(heads)::value;
+        launch_pass<scalar_t, C, false, G>(qc, go, kc, vc, lc, delta, img, ord, offs, g,
+                                           exclude_same_image, scale, dq, nullptr);
+        launch_pass<scalar_t, C, true, G>(kc, vc, qc, go, lc, delta, img, ord, offs, g,
+                                          exclude_same_image, scale, dk, &dv);
+      });
     });
   });
   return {dq, dk, dv};

@@ -9,22 +9,25 @@
 //   n_theta, n_h, window (<= 31), exclude_same_image, scale: as in windowed_attention_fwd.
 // Returns out (T, H, C) q.dtype and lse (T, H) float32, as windowed_attention_fwd.
 //
-// Design (docs/backends.md "CUDA kernels"): one block of 4 warps per (cell, head). All
-// queries of a cell share their window cells, so the block walks the window's ranges of
-// sorted positions (at most 2 per window row) once, in chunks of 64 keys: it stages the
-// chunk's K and V rows (head h) in shared memory, and every warp computes the scores of 16
-// of the cell's queries against the chunk with mma.sync m16n8k16 (fp32 accumulation), masks
+// Design (docs/backends.md "CUDA kernels"): one block of 4 warps per (cell, group of G heads),
+// G = 1, 2 or 4 from the mean cell occupancy (tile::tiled_heads_per_block). All queries
+// of a cell share their window cells, so the block walks the window's ranges of sorted
+// positions (at most 2 per window row) once per pass, in chunks of 64 keys: it stages the
+// chunk's tokens once and their K and V rows of the G heads in shared memory, and every warp
+// takes one (16-query tile, head) unit and computes the scores of those queries against the
+// chunk with mma.sync m16n8k16 (fp32 accumulation), masks
 // same-image pairs per query, runs the online softmax in registers (exp2 domain) and
 // accumulates P V, again on tensor cores (P rounded to the input dtype, as flash attention
 // does). Nothing is materialised beyond one chunk of K/V in shared memory. Tokens with an
 // invalid cell (sorted past offsets[n_cells]) get out = 0 and lse = -inf from one extra
-// block per head. Fixed chunk order and fixed reductions: bit-identical run to run.
+// block per head group. Fixed chunk order and fixed reductions: bit-identical run to run.
 #include <ATen/ATen.h>
 #include <ATen/Dispatch.h>
 #include <c10/cuda/CUDAGuard.h>
 #include <cuda_bf16.h>
 #include <cuda_fp16.h>
 
+#include <atomic>
 #include <cstdint>
 #include <limits>
 
@@ -40,7 +43,7 @@ namespace {
 using namespace tile;
 
 // Fragment layouts and the building blocks: see cuda/tile.cuh.
-template <typename scalar_t, int C>
+template <typename scalar_t, int C, int G>
 __global__ void __launch_bounds__(kTileThreads, kTileMinBlocks<C>)
     attention_fwd_tiled_kernel(const scalar_t* __restrict__ q, const scalar_t* __restrict__ k,
                                const scalar_t* __restrict__ v,
@@ -52,10 +55,13 @@ __global__ void __launch_bounds__(kTileThreads, kTileMinBlocks<C>)
   static_assert(C % 16 == 0 && C <= 128, "C must be a multiple of 16, at most 128");
   constexpr int NT = C / 8;          // n-tiles of the output
   constexpr int NS = kKeyChunk / 8;  // n-tiles of the scores of one chunk
+  constexpr int kHeadTile = kKeyChunk * kLd<C>;  // elements of one head's staged chunk
   constexpr float kNegInf = -std::numeric_limits<float>::infinity();
 
-  __shared__ alignas(16) scalar_t sK[kKeyChunk * kLd<C>];
-  __shared__ alignas(16) scalar_t sV[kKeyChunk * kLd<C>];
+  // sK[G][kKeyChunk][kLd<C>], then sV likewise (dynamic: G = 4 passes 48 KB at C = 48).
+  extern __shared__ __align__(16) unsigned char tiled_smem[];
+  scalar_t* const sK = reinterpret_cast<scalar_t*>(tiled_smem);
+  scalar_t* const sV = sK + G * kHeadTile;
   __shared__ int64_t sTok[kKeyChunk];
   __shared__ int64_t sImg[kKeyChunk];
   __shared__ int64_t sBegin[kMaxRanges];
@@ -63,7 +69,8 @@ __global__ void __launch_bounds__(kTileThreads, kTileMinBlocks<C>)
   __shared__ int sRanges;
 
   const int64_t c = blockIdx.x;
-  const int64_t h = blockIdx.y;
+  const int64_t h0 = static_cast<int64_t>(blockIdx.y) * G;  // the block's first head
+  const int n_heads = static_cast<int>(H - h0 < G ? H - h0 : G);
   const int tid = threadIdx.x;
   const int warp = tid / kWarpSize;
   const int lane = tid % kWarpSize;
@@ -71,7 +78,9 @@ __global__ void __launch_bounds__(kTileThreads, kTileMinBlocks<C>)
   const int tig = lane & 3;
 
   if (c == g.n_cells) {  // tokens off the grid: out = 0, lse = -inf
-    zero_off_grid<scalar_t, C>(offsets, order, g.n_cells, T, H, h, out, nullptr, lse);
+    for (int hh = 0; hh < n_heads; ++hh) {
+      zero_off_grid<scalar_t, C>(offsets, order, g.n_cells, T, H, h0 + hh, out, nullptr, lse);
+    }
     return;
   }
   const int64_t qb = offsets[c];
@@ -82,10 +91,16 @@ __global__ void __launch_bounds__(kTileThreads, kTileMinBlocks<C>)
   __syncthreads();
   const int64_t n_keys = sStart[sRanges];
 
-  for (int64_t q0 = qb; q0 < qe; q0 += kTileWarps * kRowsPerWarp) {
-    const int64_t w0 = q0 + warp * kRowsPerWarp;
-    const bool active = w0 < qe;  // warp-uniform
-    const RowTokens rt = row_tokens(w0, qe, active, gid, order, image_id);
+  // Work units: (16-query tile, head) pairs (tile_units); every pass stages each chunk's keys
+  // once for the block's G heads.
+  const int64_t n_units = tile_units(qb, qe, n_heads);
+  for (int64_t u0 = 0; u0 < n_units; u0 += kTileWarps) {
+    const TileUnit u = tile_unit(u0, warp, n_units, n_heads, qb);
+    const bool active = u.active;  // warp-uniform
+    const int64_t h = h0 + u.hh;
+    const scalar_t* const sKh = sK + u.hh * kHeadTile;
+    const scalar_t* const sVh = sV + u.hh * kHeadTile;
+    const RowTokens rt = row_tokens(u.w0, qe, active, gid, order, image_id);
     uint32_t qa[C / 16][4];
     load_a<scalar_t, C>(q, rt, H, h, tig, qa);
     float o[NT][4];
@@ -103,13 +118,13 @@ __global__ void __launch_bounds__(kTileThreads, kTileMinBlocks<C>)
         stage_chunk_token(tid, k0, n_keys, order, image_id, sBegin, sStart, sTok, sImg);
       }
       __syncthreads();
-      stage_chunk_rows<scalar_t, C>(sTok, k, v, H, h, sK, sV);
+      stage_chunk_rows<scalar_t, C, G>(sTok, k, v, H, h0, n_heads, sK, sV);
       __syncthreads();
       if (!active) continue;
 
       // Scores of the warp's 16 queries against the chunk's 64 keys.
       float sc[NS][4];
-      mma_rows_t<scalar_t, C>(qa, sK, gid, tig, sc);
+      mma_rows_t<scalar_t, C>(qa, sKh, gid, tig, sc);
       // Mask (key off the list, same image) and scale into the exp2 domain.
       float mx[2] = {kNegInf, kNegInf};
 #pragma unroll
@@ -149,7 +164,7 @@ __global__ void __launch_bounds__(kTileThreads, kTileMinBlocks<C>)
           l[e >> 1] += p;
         }
       }
-      mma_p_rows<scalar_t, C>(sc, sV, gid, tig, o);  // O += P V
+      mma_p_rows<scalar_t, C>(sc, sVh, gid, tig, o);  // O += P V
     }
     if (!active) continue;
     float inv[2];
@@ -170,15 +185,18 @@ __global__ void __launch_bounds__(kTileThreads, kTileMinBlocks<C>)
   }
 }
 
-template <typename scalar_t, int C>
+template <typename scalar_t, int C, int G>
 void launch_fwd_tiled(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
                       const at::Tensor& image_id, const at::Tensor& order,
                       const at::Tensor& offsets, const WindowGeom& g, bool exclude_same_image,
                       double scale, at::Tensor& out, at::Tensor& lse) {
   const int64_t T = q.size(0), H = q.size(1);
-  const dim3 grid(static_cast<unsigned>(g.n_cells + 1), static_cast<unsigned>(H));
-  attention_fwd_tiled_kernel<scalar_t, C><<<grid, kTileThreads, 0,
-                                            at::cuda::getCurrentCUDAStream()>>>(
+  const dim3 grid(static_cast<unsigned>(g.n_cells + 1), static_cast<unsigned>((H + G - 1) / G));
+  const auto kernel = attention_fwd_tiled_kernel<scalar_t, C, G>;
+  const size_t smem = tiled_smem_bytes<C>(G);
+  static std::atomic<uint64_t> smem_opted{0};
+  allow_dynamic_smem(kernel, smem, q.get_device(), smem_opted);
+  kernel<<<grid, kTileThreads, smem, at::cuda::getCurrentCUDAStream()>>>(
       q.data_ptr<scalar_t>(), k.data_ptr<scalar_t>(), v.data_ptr<scalar_t>(),
       image_id.data_ptr<int64_t>(), order.data_ptr<int64_t>(), offsets.data_ptr<int64_t>(), T,
       H, g, exclude_same_image, static_cast<float>(scale * 1.4426950408889634),  // log2(e)
@@ -206,8 +224,11 @@ std::tuple<at::Tensor, at::Tensor> attention_fwd_tiled(
   dispatch_half_types(q.scalar_type(), [&](auto tag) {
     using scalar_t = typename decltype(tag)::type;
     dispatch_tile_dim<kFwdMaxDim>(C, [&](auto cc) {
-      launch_fwd_tiled<scalar_t, decltype(cc)::value>(qc, kc, vc, img, ord, offs, g,
-                                                      exclude_same_image, scale, out, lse);
+      constexpr int kC = decltype(cc)::value;
+      dispatch_tile_heads(T, H, C, g.n_cells, [&](auto heads) {
+        launch_fwd_tiled<scalar_t, kC, decltype(heads)::value>(
+            qc, kc, vc, img, ord, offs, g, exclude_same_image, scale, out, lse);
+      });
     });
   });
   return {out, lse};
