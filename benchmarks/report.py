@@ -21,7 +21,7 @@ import json
 import re
 import sys
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +33,9 @@ ROOT = Path(__file__).resolve().parent.parent
 DOCS = ROOT / "docs" / "benchmarks.md"
 DOCS_BEGIN = "<!-- results:begin (written by python -m benchmarks.report --update-docs) -->"
 DOCS_END = "<!-- results:end -->"
+# rewritten after every row, removed when the run finishes (a run stopped from outside
+# leaves it: python -m benchmarks.report --from-json DIR/report_partial.json renders it)
+PARTIAL_NAME = "report_partial.json"
 CPU_CONFIGS = ("paper", "2x", "paper_b4")
 NEIGHBOR_CHECK_MAX_PAIRS = 50_000_000  # explicit lists beyond this would be > 400 MB
 
@@ -125,8 +128,12 @@ def resolve_settings(args: argparse.Namespace) -> dict[str, Any]:
 class Runner:
     """Runs every (config, method, pass) row and collects the results."""
 
-    def __init__(self, settings: dict[str, Any], seed: int, progress: bool) -> None:
+    def __init__(self, settings: dict[str, Any], seed: int, progress: bool,
+                 on_row: Callable[[Runner], None] | None = None) -> None:
+        """``on_row(runner)`` is called after every row (the report writes its partial JSON
+        there); without the progress bar each row is also logged as one line."""
         self.s = settings
+        self.on_row = on_row
         self.device: torch.device = settings["device"]
         self.dtype: torch.dtype = settings["dtype"]
         self.seed = seed
@@ -169,12 +176,22 @@ class Runner:
                         self.rows.append(self._base_row(config, None, method, pass_)
                                          | _status("error", _describe(exc)))
                         bar.update()
+                        self._row_done(self.rows[-1])
                 continue
             self._check_neighbors(inp)
             self._run_config(inp, bar)
             del inp
             _free(self.device)
         bar.close()
+
+    def _row_done(self, row: dict[str, Any]) -> None:
+        if not self.progress:
+            took = f" {_ms(row['time_s'])} ms" if row.get("time_s") is not None else ""
+            why = f" ({_short(row['reason'], 100)})" if row.get("reason") else ""
+            print(f"[{time.monotonic() - self.started:6.0f} s] {row['config']} {row['method']} "
+                  f"{row['pass']}: {row['status']}{took}{why}", flush=True)
+        if self.on_row is not None:
+            self.on_row(self)
 
     def _check_neighbors(self, inp: cm.BenchInputs) -> None:
         """The window counts used for the pair statistics agree with cdo.window_neighbors."""
@@ -230,6 +247,7 @@ class Runner:
                     row["note"] = method.note
                 self.rows.append(row)
                 bar.update()
+                self._row_done(row)
             del state
             _free(self.device)
 
@@ -680,7 +698,18 @@ def run_report(args: argparse.Namespace) -> dict[str, Any]:
         "backends": cm.backend_status(device),
     }
     meta |= measure_machine(device, dtype)
-    runner = Runner(settings, args.seed, progress=not args.no_progress)
+    partial = args.out / PARTIAL_NAME
+
+    def write_partial(runner: Runner) -> None:
+        # what a run stopped from outside (a time limit) leaves: render it with --from-json
+        meta_now = meta | {"checks": runner.checks, "neighbor_checks": runner.neighbor_checks,
+                           "partial": True, "wall_s": time.perf_counter() - started}
+        args.out.mkdir(parents=True, exist_ok=True)
+        tmp = partial.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"meta": meta_now, "rows": runner.rows}, default=str))
+        tmp.replace(partial)
+
+    runner = Runner(settings, args.seed, progress=not args.no_progress, on_row=write_partial)
     runner.run()
     meta["checks"] = runner.checks
     meta["neighbor_checks"] = runner.neighbor_checks
@@ -699,6 +728,8 @@ def main(argv: list[str] | None = None) -> int:
     result = merge_results(args.from_json) if args.from_json else run_report(args)
     finish(result)
     paths = write_outputs(result, args.out)
+    if not args.from_json:
+        (args.out / PARTIAL_NAME).unlink(missing_ok=True)
     print(markdown_table(result["rows"]))
     print()
     for c in result["meta"].get("checks", []):

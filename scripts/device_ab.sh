@@ -12,8 +12,10 @@
 #                     no second pair)
 #   AB_AFTER="stages" then run scripts/device_run.sh with these stages (e.g. "bench") in the
 #                     faster tree: B where B's tests passed and its summed medians of
-#                     paper pipeline_ms + 4x fwd_ms + 4x bwd_ms are lower, else A; its
-#                     files land under $OUT/run as device_run.sh leaves them.
+#                     the AB_SCORE terms are lower, else A; its files land under $OUT/run
+#                     as device_run.sh leaves them.
+#   AB_SCORE          the timings summed for the winner, "config:key ..." of
+#                     timing_cuda.json (default "paper:pipeline_ms 4x:fwd_ms 4x:bwd_ms")
 #   AB_RETEST_A=0     where A wins because B's tests failed, do not add A's tests to AB_AFTER
 # Files: $OUT/device_ab.tar.gz (logs, the four timing JSONs) and $OUT/ab_summary.txt.
 set -uo pipefail
@@ -100,10 +102,10 @@ for config in ("paper", "2x", "4x", "1M"):
 EOF
 pack
 if [ -n "${AB_AFTER:-}" ]; then
-    winner=$($PY - "$LOG" "$tests_rc" <<'EOF'
+    winner=$($PY - "$LOG" "$tests_rc" "${AB_SCORE:-paper:pipeline_ms 4x:fwd_ms 4x:bwd_ms}" <<'EOF'
 import json, statistics, sys
 from pathlib import Path
-log, tests_rc = Path(sys.argv[1]), int(sys.argv[2])
+log, tests_rc, terms = Path(sys.argv[1]), int(sys.argv[2]), sys.argv[3].split()
 def score(v):
     vals = []
     for r in (v + "1", v + "2"):
@@ -111,7 +113,7 @@ def score(v):
         if f.exists():
             d = json.loads(f.read_text())
             try:
-                vals.append(d["paper"]["pipeline_ms"] + d["4x"]["fwd_ms"] + d["4x"]["bwd_ms"])
+                vals.append(sum(d[c][k] for c, k in (t.split(":") for t in terms)))
             except (KeyError, TypeError):
                 pass
     return statistics.median(vals) if vals else float("inf")

@@ -6,6 +6,7 @@
 #   attention kernels, NCU_KERNELS a regex of kernel names)
 #   TESTS  the test paths to run on the GPU (default tests/test_cuda_backend.py)
 #   BENCH_ARGS  extra arguments of benchmarks.report (e.g. --configs paper,4x)
+#   BENCH2_ARGS  arguments of a second report run after the first (into $OUT/run/report2)
 #   SAN_TOOLS  compute-sanitizer tools (default: memcheck racecheck)
 #   T_BUILD, T_TEST, T_SANITIZE, T_TIMING, T_BENCH, T_MODEL  per-stage time limits [s]
 # Files: $OUT/device_run.tar.gz (all logs, JSON, plots) and $OUT/summary.txt.
@@ -82,6 +83,16 @@ if has bench; then
     summary "report rc=$?"
     tail -60 "$LOG/report.log"
     pack
+    if [ -n "${BENCH2_ARGS:-}" ]; then
+        # a second report (e.g. the Flex methods alone), in $LOG/report2; merge the two with
+        # python -m benchmarks.report --from-json (a run stopped at its limit leaves
+        # report_partial.json)
+        # shellcheck disable=SC2086
+        timeout "${T_BENCH2:-300}" $PY -m benchmarks.report --device cuda --out "$LOG/report2" --no-progress $BENCH2_ARGS > "$LOG/report2.log" 2>&1
+        summary "report2 rc=$?"
+        tail -30 "$LOG/report2.log"
+        pack
+    fi
 fi
 if has model && [ -f benchmarks/bench_model_memory.py ]; then
     timeout "${T_MODEL:-120}" $PY -m benchmarks.bench_model_memory --out "$LOG/model_memory.json" > "$LOG/model_memory.log" 2>&1

@@ -56,6 +56,7 @@ def test_report_runs_on_cpu_and_exact_methods_agree(tmp_path):
     rows = [r for r in result["rows"] if r.get("time_s") is not None]
     assert {r["method"] for r in rows} >= {"ours[torch]", "sdpa_masked"}
     assert list(tmp_path.glob("*_time.png")) and list(tmp_path.glob("*.md"))
+    assert not (tmp_path / report.PARTIAL_NAME).exists()  # removed once the run finished
     diffs = [r["max_rel_diff"] for r in rows if isinstance(r.get("max_rel_diff"), float)]
     assert diffs and max(diffs) < 1e-5
 
@@ -71,6 +72,33 @@ def test_report_budget_skips_the_remaining_rows_and_still_writes(tmp_path):
     rows = json.loads(path.read_text())["rows"]
     assert rows and all(r["status"] == "skipped" for r in rows)
     assert all("--budget-s" in r["reason"] for r in rows)
+
+
+def test_report_stopped_midway_leaves_its_rows_for_from_json(tmp_path, monkeypatch):
+    calls = []
+    run_row = report.Runner._run_row
+
+    def stop_at_third_row(self, *args, **kwargs):
+        calls.append(args[1].name)
+        if len(calls) == 3:
+            raise KeyboardInterrupt  # what a time limit's signal does to the run
+        return run_row(self, *args, **kwargs)
+
+    monkeypatch.setattr(report.Runner, "_run_row", stop_at_third_row)
+    with pytest.raises(KeyboardInterrupt):
+        report.main([
+            "--device", "cpu", "--configs", "paper", "--repeats", "1", "--warmup", "1",
+            "--methods", "ours[torch]", "--out", str(tmp_path), "--no-progress",
+        ])
+    partial = tmp_path / report.PARTIAL_NAME
+    data = json.loads(partial.read_text())
+    assert data["meta"]["partial"] is True
+    assert [(r["method"], r["pass"], r["status"]) for r in data["rows"]] == [
+        ("ours[torch]", "grid", "ok"), ("ours[torch]", "fwd", "ok")]
+    monkeypatch.undo()
+    assert report.main(["--from-json", str(partial), "--out", str(tmp_path / "r")]) == 0
+    (path,) = (tmp_path / "r").glob("report_cpu_*.json")
+    assert len(json.loads(path.read_text())["rows"]) == 2
 
 
 def test_time_callable_gives_fast_calls_more_repeats_within_the_caps():
