@@ -26,11 +26,12 @@ namespace tile {
 
 constexpr int kTileWarps = 4;
 constexpr int kTileThreads = kTileWarps * kWarpSize;
-// Blocks per SM the tiled forward's registers are budgeted for: 3 (up to 170 registers) for
-// C <= 96, 2 above. With the plain launch bound ptxas capped C = 48 at 128 registers and
-// spilled in the key loop (ncu: 52M local-memory requests per 1M-token forward, H100).
+// Blocks per SM the tiled forward's registers are budgeted for: 4 (up to 128 registers) for
+// C <= 48, 3 (up to 170) for C <= 96, 2 above. At C = 48, 128 registers spill 8-12 bytes in
+// the key loop, but a budget of 3 blocks (156-160 registers, no spill) ran the 1M forward
+// 1.2x slower (H100, run 3): the kernel is latency-bound and the fourth block hides more.
 template <int C>
-constexpr int kTileMinBlocks = C > 96 ? 2 : 3;
+constexpr int kTileMinBlocks = C > 96 ? 2 : (C > 48 ? 3 : 4);
 constexpr int kRowsPerWarp = 16;
 constexpr int kKeyChunk = 64;
 constexpr int kMaxRanges = 64;  // 2 per window row: window <= 31
