@@ -671,6 +671,25 @@ class DenseSDPA(Method):
         return nb * (inp.n_tokens / nb) ** 2
 
 
+class DenseSDPAAuto(DenseSDPA):
+    """Dense SDPA with PyTorch's own kernel choice (CUDA only: on the CPU it is the same call
+    as ``sdpa_dense``). On an H100 with torch 2.11 this is faster than the flash kernel
+    ``sdpa_dense`` is pinned to, so the report's "x dense" ratios take the faster of the two."""
+
+    name = "sdpa_dense_auto"
+
+    def unavailable_reason(self, device: torch.device, dtype: torch.dtype) -> str | None:
+        if device.type != "cuda":
+            return "the same call as sdpa_dense off CUDA"
+        return None
+
+    def forward(self, inp: BenchInputs, state: Any, q: torch.Tensor, k: torch.Tensor,
+                v: torch.Tensor) -> torch.Tensor:
+        nb = inp.cache.setdefault("frame_blocks", frame_blocks(inp))
+        out = _sdpa(_frames_view(q, nb), _frames_view(k, nb), _frames_view(v, nb), None)
+        return _from_frames(out)
+
+
 class MaskedSDPA(Method):
     """SDPA with the exact (F, 1, T/F, T/F) boolean window mask: the same outputs as ours.
     Queries without candidates get their own key unmasked (so no row is fully masked, which
@@ -973,4 +992,5 @@ def methods_for(device: torch.device) -> list[Method]:
     from crossdepth_ops.ops import registry
 
     ours: list[Method] = [Ours(name) for name in registry.BACKENDS]
-    return [*ours, DenseSDPA(), MaskedSDPA(), FlexExact(), FlexKVBlocks(), PaddedGather()]
+    return [*ours, DenseSDPA(), DenseSDPAAuto(), MaskedSDPA(), FlexExact(), FlexKVBlocks(),
+            PaddedGather()]

@@ -355,10 +355,25 @@ def add_ratios(rows: list[dict[str, Any]]) -> None:
         if r.get("status") != "ok":
             continue
         dense_pass = {"fwd": "fwd", "fwd+bwd": "fwd+bwd", "pipeline": "fwd+bwd"}.get(r["pass"])
-        dense = times.get((r["config"], "sdpa_dense", dense_pass)) if dense_pass else None
+        dense = _dense_time(times, r["config"], dense_pass) if dense_pass else None
         flex = times.get((r["config"], "flex_exact", r["pass"]))
         r["speedup_vs_dense"] = dense / r["time_s"] if dense else None
         r["speedup_vs_flex"] = flex / r["time_s"] if flex else None
+
+
+DENSE_METHODS = ("sdpa_dense", "sdpa_dense_auto")
+
+
+def _dense_time(times: dict[tuple[str, str, str], float], config: str, pass_: str
+                ) -> float | None:
+    """The faster dense SDPA (flash-pinned or PyTorch's own choice) of a config and pass."""
+    found = [times[(config, m, pass_)] for m in DENSE_METHODS if (config, m, pass_) in times]
+    return min(found) if found else None
+
+
+def _find_dense(rows: list[dict[str, Any]], config: str, pass_: str) -> dict[str, Any] | None:
+    found = [r for m in DENSE_METHODS if (r := _find(rows, config, m, pass_)) is not None]
+    return min(found, key=lambda r: r["time_s"]) if found else None
 
 
 def add_floors(rows: list[dict[str, Any]], meta: dict[str, Any]) -> None:
@@ -401,26 +416,29 @@ def _find(rows: list[dict[str, Any]], config: str, method: str, pass_: str
 def headline(rows: list[dict[str, Any]], meta: dict[str, Any]) -> list[str]:
     """The headline ratios, one line each."""
     lines = [f"Headline ({meta.get('dtype')}, {meta.get('card')}):"]
-    dense_name = "dense flash SDPA" if meta.get("device") == "cuda" else "dense SDPA"
+    def dense_name(row: dict[str, Any] | None) -> str:
+        if row is not None and row["method"] == "sdpa_dense_auto":
+            return "dense SDPA (PyTorch's kernel choice, faster than flash here)"
+        return "dense flash SDPA" if meta.get("device") == "cuda" else "dense SDPA"
 
     def ratio(a: dict[str, Any] | None, b: dict[str, Any] | None) -> str:
         return f"{b['time_s'] / a['time_s']:.2f}x" if a and b else "n/a"
 
     pipe = _best(rows, "paper", "pipeline")
-    dense = _find(rows, "paper", "sdpa_dense", "fwd+bwd")
+    dense = _find_dense(rows, "paper", "fwd+bwd")
     flex = _find(rows, "paper", "flex_exact", "pipeline")
     if pipe:
         lines.append(
             f"  paper, pipeline (bin + sort + attention fwd+bwd), {pipe['method']} "
-            f"{_ms(pipe['time_s'])} ms: {ratio(pipe, dense)} vs {dense_name} fwd+bwd "
+            f"{_ms(pipe['time_s'])} ms: {ratio(pipe, dense)} vs {dense_name(dense)} fwd+bwd "
             f"({_ms(dense['time_s']) if dense else 'n/a'} ms), {ratio(pipe, flex)} vs exact "
             f"Flex create_block_mask + fwd+bwd ({_ms(flex['time_s']) if flex else 'n/a'} ms)")
     else:
         lines.append("  paper pipeline: not run")
-    ours4, dense4 = _best(rows, "4x", "fwd+bwd"), _find(rows, "4x", "sdpa_dense", "fwd+bwd")
+    ours4, dense4 = _best(rows, "4x", "fwd+bwd"), _find_dense(rows, "4x", "fwd+bwd")
     if ours4:
         lines.append(f"  4x, fwd+bwd, {ours4['method']} {_ms(ours4['time_s'])} ms: "
-                     f"{ratio(ours4, dense4)} vs {dense_name} "
+                     f"{ratio(ours4, dense4)} vs {dense_name(dense4)} "
                      f"({_ms(dense4['time_s']) if dense4 else 'n/a'} ms)")
     else:
         lines.append("  4x fwd+bwd: not run")
@@ -640,7 +658,8 @@ def update_docs(result: dict[str, Any], paths: dict[str, Path], docs: Path = DOC
 
 def merge_results(paths: Iterable[Path]) -> dict[str, Any]:
     """Rows of several results files (later files replace earlier rows of the same config,
-    method and pass); meta of the first, with the union of configs and checks."""
+    method and pass, except that a row that did not run never replaces one that did); meta
+    of the first, with the union of configs and checks."""
     merged: dict[str, Any] | None = None
     for path in paths:
         data = json.loads(Path(path).read_text())
@@ -648,10 +667,13 @@ def merge_results(paths: Iterable[Path]) -> dict[str, Any]:
             merged = data
             merged["meta"].setdefault("sources", [])
         else:
-            keys = {(r["config"], r["method"], r["pass"]) for r in data["rows"]}
-            merged["rows"] = [r for r in merged["rows"]
-                              if (r["config"], r["method"], r["pass"]) not in keys]
-            merged["rows"] += data["rows"]
+            def key(r: dict[str, Any]) -> tuple[str, str, str]:
+                return r["config"], r["method"], r["pass"]
+
+            ran = {key(r) for r in merged["rows"] if r.get("status") == "ok"}
+            new_rows = [r for r in data["rows"] if r.get("status") == "ok" or key(r) not in ran]
+            keys = {key(r) for r in new_rows}
+            merged["rows"] = [r for r in merged["rows"] if key(r) not in keys] + new_rows
             merged["meta"]["checks"] = merged["meta"].get("checks", []) + \
                 data["meta"].get("checks", [])
             merged["meta"]["neighbor_checks"] = {**merged["meta"].get("neighbor_checks", {}),
