@@ -639,8 +639,11 @@ def update_docs(result: dict[str, Any], paths: dict[str, Path], docs: Path = DOC
         DOCS_BEGIN,
         f"### {meta.get('card')} ({meta.get('device')}, {meta.get('dtype')}), {meta.get('date')}",
         "",
-        f"Produced by `{meta.get('command')}` (torch {meta.get('torch')}, CUDA "
-        f"{meta.get('cuda')}); files: [{paths['json'].name}]({rel(paths['json'])}).",
+        (f"Produced by `{meta.get('command')}`" if len(meta.get("commands") or []) < 2 else
+         "Merged (`--from-json`, later runs' rows replace earlier ones) from "
+         + "; ".join(f"`{c}`" for c in meta["commands"]))
+        + f" (torch {meta.get('torch')}, CUDA {meta.get('cuda')}); files: "
+        f"[{paths['json'].name}]({rel(paths['json'])}).",
         "",
         "```",
         *result["headline"],
@@ -666,6 +669,7 @@ def merge_results(paths: Iterable[Path]) -> dict[str, Any]:
         if merged is None:
             merged = data
             merged["meta"].setdefault("sources", [])
+            merged["meta"]["commands"] = [data["meta"].get("command")]
         else:
             def key(r: dict[str, Any]) -> tuple[str, str, str]:
                 return r["config"], r["method"], r["pass"]
@@ -674,6 +678,7 @@ def merge_results(paths: Iterable[Path]) -> dict[str, Any]:
             new_rows = [r for r in data["rows"] if r.get("status") == "ok" or key(r) not in ran]
             keys = {key(r) for r in new_rows}
             merged["rows"] = [r for r in merged["rows"] if key(r) not in keys] + new_rows
+            merged["meta"]["commands"].append(data["meta"].get("command"))
             merged["meta"]["checks"] = merged["meta"].get("checks", []) + \
                 data["meta"].get("checks", [])
             merged["meta"]["neighbor_checks"] = {**merged["meta"].get("neighbor_checks", {}),

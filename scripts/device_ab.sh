@@ -2,7 +2,7 @@
 # A/B of two kernel versions on one GPU in one device call: the tree as it is (A) against
 # the tree with one or more patches applied in order (B), so that both are timed on the same
 # card.
-#   bash scripts/device_ab.sh scripts/patches/gpu-next.patch [scripts/patches/lane-pairs.patch]
+#   bash scripts/device_ab.sh scripts/patches/a.patch [scripts/patches/b.patch]
 # Builds A and B in copies under /tmp (at the same time, half the cores each), runs TESTS
 # (default tests/test_cuda_backend.py) on B, then benchmarks/cuda_timing.py on A, B, A, B
 # (CUDA_TIMING_CONFIGS, default paper,4x,1M), and prints a table of the medians.
