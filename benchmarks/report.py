@@ -37,6 +37,11 @@ DOCS_END = "<!-- results:end -->"
 # leaves it: python -m benchmarks.report --from-json DIR/report_partial.json renders it)
 PARTIAL_NAME = "report_partial.json"
 CPU_CONFIGS = ("paper", "2x", "paper_b4")
+# The largest relative difference (max over out, dq, dk, dv) at which two exact methods still
+# agree, per input dtype: in bf16/fp16 the methods round P, the partial sums and the outputs
+# differently (measured on an H100: up to 7e-3 between correct methods), in fp32 only the
+# summation order differs (up to 4e-7 measured on the CPU).
+EXACT_TOLERANCE = {"bf16": 5e-2, "fp16": 5e-2, "fp32": 1e-4, "fp64": 1e-9}
 NEIGHBOR_CHECK_MAX_PAIRS = 50_000_000  # explicit lists beyond this would be > 400 MB
 
 
@@ -376,6 +381,16 @@ def _find_dense(rows: list[dict[str, Any]], config: str, pass_: str) -> dict[str
     return min(found, key=lambda r: r["time_s"]) if found else None
 
 
+def add_check_flags(rows: list[dict[str, Any]]) -> None:
+    """``check_ok`` on every checked row: its difference to the reference method is within
+    EXACT_TOLERANCE of its dtype (a wrong "exact" method cannot win unnoticed)."""
+    for r in rows:
+        diff = r.get("max_rel_diff")
+        if (r.get("status") == "ok" and isinstance(diff, (int, float))
+                and r.get("check_ref") not in (None, r["method"])):
+            r["check_ok"] = bool(diff <= EXACT_TOLERANCE.get(r["dtype"], 1e-4))
+
+
 def add_floors(rows: list[dict[str, Any]], meta: dict[str, Any]) -> None:
     """For exact forward rows: the bytes floor (read q, k, v and write out once at the
     measured copy bandwidth), the arithmetic floor (pairs * H * C * 4 flops at the measured
@@ -458,13 +473,20 @@ def headline(rows: list[dict[str, Any]], meta: dict[str, Any]) -> list[str]:
             f"TFLOP/s); achieved {big['achieved_GBps']:.1f} GB/s, "
             f"{big['achieved_TFLOPs']:.3g} TFLOP/s"
             + (f" = {big['time_s'] / max(fb, ff):.1f}x the higher floor" if fb and ff else ""))
-    worst = max((c for c in meta.get("checks", [])), default=None,
-                key=lambda c: max(v for k, v in c.items() if k in ("out", "dq", "dk", "dv")))
-    if worst:
-        value = max(v for k, v in worst.items() if k in ("out", "dq", "dk", "dv"))
-        lines.append(f"  exactness: largest relative difference between exact methods "
-                     f"{value:.2e} ({worst['method']} vs {worst['reference']}, "
-                     f"{worst['config']} {worst['pass']})")
+    checked = [r for r in rows if "check_ok" in r]
+    bad = [r for r in checked if not r["check_ok"]]
+    good = [r for r in checked if r["check_ok"]]
+    if bad:
+        lines.append(f"  exactness: {len(bad)} of {len(checked)} checks MISMATCH (above "
+                     f"the {bad[0]['dtype']} tolerance "
+                     f"{EXACT_TOLERANCE.get(bad[0]['dtype'], 1e-4):.0e}): "
+                     + ", ".join(f"{r['method']} {r['config']} {r['pass']} "
+                                 f"{r['max_rel_diff']:.1e}" for r in bad))
+    if good:
+        worst = max(good, key=lambda r: r["max_rel_diff"])
+        lines.append(f"  exactness: {len(good)} checks within tolerance, largest relative "
+                     f"difference {worst['max_rel_diff']:.2e} ({worst['method']} vs "
+                     f"{worst['check_ref']}, {worst['config']} {worst['pass']})")
     return lines
 
 
@@ -508,7 +530,9 @@ def markdown_table(rows: list[dict[str, Any]]) -> str:
 def _check_cell(row: dict[str, Any]) -> str:
     if row.get("status") != "ok" or row.get("max_rel_diff") is None:
         return ""
-    return "ref" if row.get("check_ref") == row["method"] else f"{row['max_rel_diff']:.1e}"
+    if row.get("check_ref") == row["method"]:
+        return "ref"
+    return f"{row['max_rel_diff']:.1e}" + (" MISMATCH" if row.get("check_ok") is False else "")
 
 
 def _short(text: str, limit: int = 160) -> str:
@@ -746,6 +770,7 @@ def run_report(args: argparse.Namespace) -> dict[str, Any]:
 
 def finish(result: dict[str, Any]) -> None:
     add_ratios(result["rows"])
+    add_check_flags(result["rows"])
     add_floors(result["rows"], result["meta"])
     result["headline"] = headline(result["rows"], result["meta"])
 

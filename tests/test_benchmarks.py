@@ -101,6 +101,26 @@ def test_report_stopped_midway_leaves_its_rows_for_from_json(tmp_path, monkeypat
     assert len(json.loads(path.read_text())["rows"]) == 2
 
 
+def test_a_wrong_exact_method_is_flagged_in_the_table_and_the_headline():
+    def row(method, diff, ref="ours[torch]"):
+        return {"config": "4x", "n_frames": 1, "method": method, "exact": True, "pass": "fwd",
+                "dtype": "bf16", "status": "ok", "time_s": 1e-3, "max_rel_diff": diff,
+                "check_ref": ref, "n_tokens": 10, "pairs": 20, "mean_candidates": 2.0,
+                "max_candidates": 3, "k_max": 2, "peak_bytes": 1024}
+
+    rows = [row("ours[torch]", 0.0, ref="ours[torch]"), row("ours[cuda]", 3e-5),
+            row("sdpa_masked", 2.7)]
+    result = {"meta": {"dtype": "bf16", "card": "test", "heads": 8, "head_dim": 48},
+              "rows": rows}
+    report.finish(result)
+    assert [r.get("check_ok") for r in rows] == [None, True, False]
+    table = report.markdown_table(rows)
+    assert table.count("MISMATCH") == 1 and "2.7e+00 MISMATCH" in table
+    text = "\n".join(result["headline"])
+    assert "1 of 2 checks MISMATCH" in text and "sdpa_masked 4x fwd 2.7e+00" in text
+    assert "1 checks within tolerance, largest relative difference 3.00e-05" in text
+
+
 def test_time_callable_gives_fast_calls_more_repeats_within_the_caps():
     cpu = torch.device("cpu")
     calls = []
