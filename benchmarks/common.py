@@ -658,11 +658,12 @@ class DenseSDPA(Method):
     name = "sdpa_dense"
     exact = False
     has_prepare = False
+    pin_flash = True  # fp16/bf16 on CUDA: the flash kernel (else PyTorch's own choice)
 
     def forward(self, inp: BenchInputs, state: Any, q: torch.Tensor, k: torch.Tensor,
                 v: torch.Tensor) -> torch.Tensor:
         nb = inp.cache.setdefault("frame_blocks", frame_blocks(inp))
-        backends = _sdpa_backends(inp.device, q.dtype, masked=False)
+        backends = _sdpa_backends(inp.device, q.dtype, masked=False) if self.pin_flash else None
         out = _sdpa(_frames_view(q, nb), _frames_view(k, nb), _frames_view(v, nb), backends)
         return _from_frames(out)
 
@@ -677,17 +678,12 @@ class DenseSDPAAuto(DenseSDPA):
     ``sdpa_dense`` is pinned to, so the report's "x dense" ratios take the faster of the two."""
 
     name = "sdpa_dense_auto"
+    pin_flash = False
 
     def unavailable_reason(self, device: torch.device, dtype: torch.dtype) -> str | None:
         if device.type != "cuda":
             return "the same call as sdpa_dense off CUDA"
         return None
-
-    def forward(self, inp: BenchInputs, state: Any, q: torch.Tensor, k: torch.Tensor,
-                v: torch.Tensor) -> torch.Tensor:
-        nb = inp.cache.setdefault("frame_blocks", frame_blocks(inp))
-        out = _sdpa(_frames_view(q, nb), _frames_view(k, nb), _frames_view(v, nb), None)
-        return _from_frames(out)
 
 
 class MaskedSDPA(Method):

@@ -360,25 +360,20 @@ def add_ratios(rows: list[dict[str, Any]]) -> None:
         if r.get("status") != "ok":
             continue
         dense_pass = {"fwd": "fwd", "fwd+bwd": "fwd+bwd", "pipeline": "fwd+bwd"}.get(r["pass"])
-        dense = _dense_time(times, r["config"], dense_pass) if dense_pass else None
+        dense_row = _best(rows, r["config"], dense_pass, DENSE_PREFIX) if dense_pass else None
+        dense = dense_row["time_s"] if dense_row else None
         flex = times.get((r["config"], "flex_exact", r["pass"]))
         r["speedup_vs_dense"] = dense / r["time_s"] if dense else None
         r["speedup_vs_flex"] = flex / r["time_s"] if flex else None
 
 
-DENSE_METHODS = ("sdpa_dense", "sdpa_dense_auto")
+# The dense SDPA rows (flash-pinned sdpa_dense, PyTorch's own choice sdpa_dense_auto): the
+# ratios take the faster of them, _best(rows, config, pass_, DENSE_PREFIX).
+DENSE_PREFIX = "sdpa_dense"
 
 
-def _dense_time(times: dict[tuple[str, str, str], float], config: str, pass_: str
-                ) -> float | None:
-    """The faster dense SDPA (flash-pinned or PyTorch's own choice) of a config and pass."""
-    found = [times[(config, m, pass_)] for m in DENSE_METHODS if (config, m, pass_) in times]
-    return min(found) if found else None
-
-
-def _find_dense(rows: list[dict[str, Any]], config: str, pass_: str) -> dict[str, Any] | None:
-    found = [r for m in DENSE_METHODS if (r := _find(rows, config, m, pass_)) is not None]
-    return min(found, key=lambda r: r["time_s"]) if found else None
+def _tolerance(dtype: str) -> float:
+    return EXACT_TOLERANCE.get(dtype, 1e-4)
 
 
 def add_check_flags(rows: list[dict[str, Any]]) -> None:
@@ -388,7 +383,7 @@ def add_check_flags(rows: list[dict[str, Any]]) -> None:
         diff = r.get("max_rel_diff")
         if (r.get("status") == "ok" and isinstance(diff, (int, float))
                 and r.get("check_ref") not in (None, r["method"])):
-            r["check_ok"] = bool(diff <= EXACT_TOLERANCE.get(r["dtype"], 1e-4))
+            r["check_ok"] = bool(diff <= _tolerance(r["dtype"]))
 
 
 def add_floors(rows: list[dict[str, Any]], meta: dict[str, Any]) -> None:
@@ -440,7 +435,7 @@ def headline(rows: list[dict[str, Any]], meta: dict[str, Any]) -> list[str]:
         return f"{b['time_s'] / a['time_s']:.2f}x" if a and b else "n/a"
 
     pipe = _best(rows, "paper", "pipeline")
-    dense = _find_dense(rows, "paper", "fwd+bwd")
+    dense = _best(rows, "paper", "fwd+bwd", DENSE_PREFIX)
     flex = _find(rows, "paper", "flex_exact", "pipeline")
     if pipe:
         lines.append(
@@ -450,7 +445,7 @@ def headline(rows: list[dict[str, Any]], meta: dict[str, Any]) -> list[str]:
             f"Flex create_block_mask + fwd+bwd ({_ms(flex['time_s']) if flex else 'n/a'} ms)")
     else:
         lines.append("  paper pipeline: not run")
-    ours4, dense4 = _best(rows, "4x", "fwd+bwd"), _find_dense(rows, "4x", "fwd+bwd")
+    ours4, dense4 = _best(rows, "4x", "fwd+bwd"), _best(rows, "4x", "fwd+bwd", DENSE_PREFIX)
     if ours4:
         lines.append(f"  4x, fwd+bwd, {ours4['method']} {_ms(ours4['time_s'])} ms: "
                      f"{ratio(ours4, dense4)} vs {dense_name(dense4)} "
@@ -479,7 +474,7 @@ def headline(rows: list[dict[str, Any]], meta: dict[str, Any]) -> list[str]:
     if bad:
         lines.append(f"  exactness: {len(bad)} of {len(checked)} checks MISMATCH (above "
                      f"the {bad[0]['dtype']} tolerance "
-                     f"{EXACT_TOLERANCE.get(bad[0]['dtype'], 1e-4):.0e}): "
+                     f"{_tolerance(bad[0]['dtype']):.0e}): "
                      + ", ".join(f"{r['method']} {r['config']} {r['pass']} "
                                  f"{r['max_rel_diff']:.1e}" for r in bad))
     if good:
@@ -683,6 +678,10 @@ def update_docs(result: dict[str, Any], paths: dict[str, Path], docs: Path = DOC
     docs.write_text(head + "\n".join(section) + tail)
 
 
+def _row_key(r: dict[str, Any]) -> tuple[str, str, str]:
+    return r["config"], r["method"], r["pass"]
+
+
 def merge_results(paths: Iterable[Path]) -> dict[str, Any]:
     """Rows of several results files (later files replace earlier rows of the same config,
     method and pass, except that a row that did not run never replaces one that did); meta
@@ -695,13 +694,11 @@ def merge_results(paths: Iterable[Path]) -> dict[str, Any]:
             merged["meta"].setdefault("sources", [])
             merged["meta"]["commands"] = [data["meta"].get("command")]
         else:
-            def key(r: dict[str, Any]) -> tuple[str, str, str]:
-                return r["config"], r["method"], r["pass"]
-
-            ran = {key(r) for r in merged["rows"] if r.get("status") == "ok"}
-            new_rows = [r for r in data["rows"] if r.get("status") == "ok" or key(r) not in ran]
-            keys = {key(r) for r in new_rows}
-            merged["rows"] = [r for r in merged["rows"] if key(r) not in keys] + new_rows
+            ran = {_row_key(r) for r in merged["rows"] if r.get("status") == "ok"}
+            new_rows = [r for r in data["rows"]
+                        if r.get("status") == "ok" or _row_key(r) not in ran]
+            keys = {_row_key(r) for r in new_rows}
+            merged["rows"] = [r for r in merged["rows"] if _row_key(r) not in keys] + new_rows
             merged["meta"]["commands"].append(data["meta"].get("command"))
             merged["meta"]["checks"] = merged["meta"].get("checks", []) + \
                 data["meta"].get("checks", [])
@@ -750,12 +747,12 @@ def run_report(args: argparse.Namespace) -> dict[str, Any]:
     }
     meta |= measure_machine(device, dtype)
     partial = args.out / PARTIAL_NAME
+    args.out.mkdir(parents=True, exist_ok=True)
 
     def write_partial(runner: Runner) -> None:
         # what a run stopped from outside (a time limit) leaves: render it with --from-json
         meta_now = meta | {"checks": runner.checks, "neighbor_checks": runner.neighbor_checks,
                            "partial": True, "wall_s": time.perf_counter() - started}
-        args.out.mkdir(parents=True, exist_ok=True)
         tmp = partial.with_suffix(".tmp")
         tmp.write_text(json.dumps({"meta": meta_now, "rows": runner.rows}, default=str))
         tmp.replace(partial)

@@ -77,22 +77,24 @@ if has profile; then
     fi
     pack
 fi
+# report NAME LIMIT_S OUT_DIR TAIL ARGS...: one benchmarks.report run, logged to $LOG/NAME.log
+report() {
+    local name=$1 limit=$2 dir=$3 lines=$4
+    shift 4
+    timeout "$limit" $PY -m benchmarks.report --device cuda --out "$dir" --no-progress "$@" \
+        > "$LOG/$name.log" 2>&1
+    summary "$name rc=$?"
+    tail -"$lines" "$LOG/$name.log"
+    pack
+}
 if has bench; then
     # shellcheck disable=SC2086
-    timeout "${T_BENCH:-540}" $PY -m benchmarks.report --device cuda --out "$LOG" --no-progress ${BENCH_ARGS:-} > "$LOG/report.log" 2>&1
-    summary "report rc=$?"
-    tail -60 "$LOG/report.log"
-    pack
-    if [ -n "${BENCH2_ARGS:-}" ]; then
-        # a second report (e.g. the Flex methods alone), in $LOG/report2; merge the two with
-        # python -m benchmarks.report --from-json (a run stopped at its limit leaves
-        # report_partial.json)
-        # shellcheck disable=SC2086
-        timeout "${T_BENCH2:-300}" $PY -m benchmarks.report --device cuda --out "$LOG/report2" --no-progress $BENCH2_ARGS > "$LOG/report2.log" 2>&1
-        summary "report2 rc=$?"
-        tail -30 "$LOG/report2.log"
-        pack
-    fi
+    report report "${T_BENCH:-540}" "$LOG" 60 ${BENCH_ARGS:-}
+    # a second report (e.g. the Flex methods alone), in $LOG/report2; merge the two with
+    # python -m benchmarks.report --from-json (a run stopped at its limit leaves
+    # report_partial.json)
+    # shellcheck disable=SC2086
+    [ -n "${BENCH2_ARGS:-}" ] && report report2 "${T_BENCH2:-300}" "$LOG/report2" 30 $BENCH2_ARGS
 fi
 if has model && [ -f benchmarks/bench_model_memory.py ]; then
     timeout "${T_MODEL:-120}" $PY -m benchmarks.bench_model_memory --out "$LOG/model_memory.json" > "$LOG/model_memory.log" 2>&1
