@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # One script for the GPU machine: build the extension (sm_90), run the GPU tests, the
 # sanitizers and the benchmark report, and leave everything under $OUT.
-#   bash scripts/device_run.sh [build] [test] [sanitize] [timing] [profile] [bench] [model]
-#   (default: all but profile; profile = per-kernel times via torch.profiler, then ncu on the
-#   attention kernels, NCU_KERNELS a regex of kernel names)
+#   bash scripts/device_run.sh [build] [test] [sanitize] [timing] [profile] [public] [bench] [model]
+#   (default: all but profile and public; profile = per-kernel times via torch.profiler, then
+#   ncu on the attention kernels, NCU_KERNELS a regex of kernel names; public = where the
+#   public API's time goes, scripts/profile_public.py on PUBLIC_CONFIG, default paper)
 #   TESTS  the test paths to run on the GPU (default tests/test_cuda_backend.py)
 #   BENCH_ARGS  extra arguments of benchmarks.report (e.g. --configs paper,4x)
 #   BENCH2_ARGS  arguments of a second report run after the first (into $OUT/run/report2)
@@ -75,6 +76,12 @@ if has profile; then
             summary "ncu $cfg rc=$?"
         done
     fi
+    pack
+fi
+if has public; then
+    timeout "${T_PUBLIC:-120}" $PY scripts/profile_public.py --config "${PUBLIC_CONFIG:-paper}" --out "$LOG" > "$LOG/public.log" 2>&1
+    summary "public rc=$?"
+    head -16 "$LOG/public.log"
     pack
 fi
 # report NAME LIMIT_S OUT_DIR TAIL ARGS...: one benchmarks.report run, logged to $LOG/NAME.log
