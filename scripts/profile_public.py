@@ -36,17 +36,7 @@ N_THETA, N_H, WINDOW = 360, 128, 5
 
 def event_median_ms(fn: Callable[[], Any], repeats: int = 200) -> float:
     """Median of CUDA events around back-to-back calls (the report's timing)."""
-    for _ in range(10):
-        fn()
-    torch.cuda.synchronize()
-    ev = [(torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True))
-          for _ in range(repeats)]
-    for a, b in ev:
-        a.record()
-        fn()
-        b.record()
-    torch.cuda.synchronize()
-    return statistics.median(a.elapsed_time(b) for a, b in ev)
+    return cm.time_callable(fn, torch.device("cuda"), repeats=repeats, warmup=10).median * 1e3
 
 
 def host_us(fn: Callable[[], Any], calls: int = 200) -> float:
