@@ -109,3 +109,19 @@ def test_deterministic(cpu_backend):
     a = cdo.window_neighbors(grid, backend=cpu_backend)
     b = cdo.window_neighbors(grid, backend=cpu_backend)
     assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+
+
+@pytest.mark.parametrize(("n_theta", "n_h", "window"), [(8, 3, 3), (360, 128, 5), (2, 1, 5)])
+def test_zero_tokens(cpu_backend, n_theta, n_h, window):
+    """A grid without tokens has empty lists (the reference once failed to reshape them), and
+    the attention over it returns empty outputs and gradients."""
+    empty = torch.zeros(0, dtype=torch.int64)
+    grid = grid_from_cells(empty, empty, n_theta=n_theta, n_h=n_h, window=window,
+                           backend=cpu_backend)
+    nbr_off, nbr_idx = cdo.window_neighbors(grid, backend=cpu_backend)
+    assert nbr_off.tolist() == [0] and nbr_idx.numel() == 0
+    q = torch.zeros(0, 2, 4, requires_grad=True)
+    out, lse = cdo.windowed_attention(q, q, q, grid, return_lse=True, backend=cpu_backend)
+    assert out.shape == (0, 2, 4) and lse.shape == (0, 2)
+    (grad,) = torch.autograd.grad(out.sum(), q, allow_unused=True)
+    assert grad is None or grad.shape == (0, 2, 4)

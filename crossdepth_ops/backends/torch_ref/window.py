@@ -51,7 +51,7 @@ def window_cells(cell: Tensor, n_theta: int, n_h: int, window: int) -> Tensor:
     cells = (f[:, None, None] * n_h + rows[:, :, None]) * n_theta + cols[:, None, :]
     keep = (rows >= 0) & (rows < n_h) & (cell >= 0)[:, None]
     cells = torch.where(keep[:, :, None], cells, torch.full_like(cells, -1))
-    return cells.reshape(cell.shape[0], -1)
+    return cells.reshape(cell.shape[0], dv.numel() * d.numel())  # explicit: Q may be 0
 
 
 def window_counts(cells: Tensor, offsets: Tensor) -> tuple[Tensor, Tensor]:
