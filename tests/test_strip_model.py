@@ -54,7 +54,6 @@ def strip_candidates(grid, strip: int) -> dict[int, list[int]]:
     n_theta, n_h, r = grid.n_theta, grid.n_h, (grid.window - 1) // 2
     offsets, order = grid.offsets.tolist(), grid.order.tolist()
     cell, image = grid.cell.tolist(), grid.image_id.tolist()
-    len1 = min(r, n_theta - r - 1) + r + 1
     strips_per_row = -(-n_theta // strip)
     n_strips = grid.n_cells // n_theta * strips_per_row
     seen: dict[int, list[int]] = {}
@@ -66,13 +65,13 @@ def strip_candidates(grid, strip: int) -> dict[int, list[int]]:
         qb, qe = offsets[c0], offsets[c0 + n]
         if qb == qe:
             continue
-        first_row, n_rows, a, length = window_rows(c0, n_theta, n_h, r)
-        length += n - 1
+        first_row, n_rows, a, len1 = window_rows(c0, n_theta, n_h, r)  # len1: one cell's
+        length = len1 + n - 1  # the strip's columns
         assert length <= n_theta, "a strip's window met itself around the cylinder"
+        wraps = a + length > n_theta
         keys: list[int] = []
         for i in range(n_rows):
             base = first_row + i * n_theta
-            wraps = a + length > n_theta
             keys += range(offsets[base + a], offsets[base + (n_theta if wraps else a + length)])
             if wraps:
                 keys += range(offsets[base], offsets[base + a + length - n_theta])
