@@ -146,3 +146,38 @@ def random_rig_grid(
         backend=backend,
         exclude_same_image=exclude_same_image,
     )
+
+
+def random_small_problem(seed: int) -> dict:
+    """A small random problem with odd grid shapes (SPEC.md leaves none of them out): 0 to 300
+    tokens, 1 to 360 columns (windows wider than the grid included), 1 to 128 rows, windows 1
+    to 9, up to 3 frames, NaN/Inf/on-axis points, tokens masked by ``valid``, one or several
+    images, and a fixed h_range (1, 2) now and then (expand it to (n_frames, 2) for the
+    kernel functions). Keys: check_pipeline's arguments (CPU tensors)."""
+    g = torch.Generator().manual_seed(seed)
+
+    def pick(options: list):
+        return options[int(torch.randint(len(options), (1,), generator=g))]
+
+    n = pick([0, 1, 2, 5, 17, 64, 300])
+    points = torch.randn(n, 3, generator=g, dtype=torch.float64) * 10
+    bad = torch.rand(n, generator=g) < pick([0.0, 0.2])
+    points[bad, 0] = pick([math.nan, math.inf, 0.0])
+    if pick([False, True]):
+        points[bad, 1] = 0.0  # with x = 0: rho = 0
+    n_frames = pick([1, 2, 3])
+    fixed = pick([None, None, torch.tensor([[-0.5, 0.5]], dtype=torch.float64)])
+    return {
+        "points": points,
+        "image_id": torch.randint(0, pick([1, 2, 6]), (n,), generator=g),
+        "frame_id": torch.randint(0, n_frames, (n,), generator=g),
+        "valid": torch.rand(n, generator=g) >= pick([0.0, 0.3]),
+        "n_frames": n_frames,
+        "n_theta": pick([1, 2, 3, 4, 7, 16, 360]),
+        "n_h": pick([1, 2, 3, 8, 128]),
+        "window": pick([1, 3, 5, 9]),
+        "exclude_same_image": pick([True, False]),
+        "n_heads": pick([1, 2]),
+        "head_dim": pick([1, 3, 8]),
+        "h_range": fixed,
+    }

@@ -23,7 +23,7 @@ from crossdepth_ops.backends import warp as warp_backend
 from crossdepth_ops.rigs import make_rig
 
 from .helpers import grid_args as grid_arguments
-from .helpers import random_rig_grid
+from .helpers import random_rig_grid, random_small_problem
 
 CPU = torch.device("cpu")
 pytestmark = pytest.mark.skipif(
@@ -362,44 +362,10 @@ def test_edge_cases_match_reference(device, dtype, case):
         check_pipeline(**tensors, **c, exclude_same_image=exclude)
 
 
-def _random_small_grid(seed: int) -> dict:
-    """A small random problem with odd grid shapes (SPEC.md leaves none of them out): 0 to 300
-    tokens, 1 to 360 columns (windows wider than the grid included), 1 to 128 rows, windows 1
-    to 9, up to 3 frames, NaN/Inf/on-axis points, tokens masked by ``valid``, one or several
-    images, and a fixed h_range now and then."""
-    g = torch.Generator().manual_seed(seed)
-
-    def pick(options: list):
-        return options[int(torch.randint(len(options), (1,), generator=g))]
-
-    n = pick([0, 1, 2, 5, 17, 64, 300])
-    points = torch.randn(n, 3, generator=g, dtype=torch.float64) * 10
-    bad = torch.rand(n, generator=g) < pick([0.0, 0.2])
-    points[bad, 0] = pick([math.nan, math.inf, 0.0])
-    if pick([False, True]):
-        points[bad, 1] = 0.0  # with x = 0: rho = 0
-    n_frames = pick([1, 2, 3])
-    fixed = pick([None, None, torch.tensor([[-0.5, 0.5]], dtype=torch.float64)])
-    return {
-        "points": points,
-        "image_id": torch.randint(0, pick([1, 2, 6]), (n,), generator=g),
-        "frame_id": torch.randint(0, n_frames, (n,), generator=g),
-        "valid": torch.rand(n, generator=g) >= pick([0.0, 0.3]),
-        "n_frames": n_frames,
-        "n_theta": pick([1, 2, 3, 4, 7, 16, 360]),
-        "n_h": pick([1, 2, 3, 8, 128]),
-        "window": pick([1, 3, 5, 9]),
-        "exclude_same_image": pick([True, False]),
-        "n_heads": pick([1, 2]),
-        "head_dim": pick([1, 3, 8]),
-        "h_range": fixed,
-    }
-
-
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("seed", range(24))
 def test_random_small_grids_match_reference(device, seed):
-    c = _random_small_grid(seed)
+    c = random_small_problem(seed)
     for key in ("points", "image_id", "frame_id", "valid"):
         c[key] = c[key].to(device)
     if c["h_range"] is not None:
