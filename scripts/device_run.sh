@@ -5,7 +5,7 @@
 #   (default: all but profile and public; profile = per-kernel times via torch.profiler, then
 #   ncu on the attention kernels, NCU_KERNELS a regex of kernel names; public = where the
 #   public API's time goes, scripts/profile_public.py on PUBLIC_CONFIG, default paper)
-#   TESTS  the test paths to run on the GPU (default tests/test_cuda_backend.py)
+#   TESTS  the test paths to run on the GPU (default tests/test_cuda_backend.py tests/test_cuda_random.py)
 #   BENCH_ARGS  extra arguments of benchmarks.report (e.g. --configs paper,4x)
 #   BENCH2_ARGS  arguments of a second report run after the first (into $OUT/run/report2)
 #   SAN_TOOLS  compute-sanitizer tools (default: memcheck racecheck)
@@ -42,7 +42,7 @@ if has test; then
     ptimeout=""
     $PY -c "import pytest_timeout" 2>/dev/null && ptimeout="--timeout=120"
     # shellcheck disable=SC2086
-    timeout "${T_TEST:-400}" $PY -m pytest -v --tb=short -p no:cacheprovider ${TESTS:-tests/test_cuda_backend.py} $ptimeout \
+    timeout "${T_TEST:-400}" $PY -m pytest -v --tb=short -p no:cacheprovider ${TESTS:-tests/test_cuda_backend.py tests/test_cuda_random.py} $ptimeout \
         --junitxml="$LOG/tests.xml" > "$LOG/tests.log" 2>&1
     summary "tests rc=$? $(tail -1 "$LOG/tests.log")"
     grep -E "(FAILED|ERROR)" "$LOG/tests.log" | grep -v "^FAILED\|^ERROR" | head -30
