@@ -149,11 +149,11 @@ def random_rig_grid(
 
 
 def random_small_problem(seed: int) -> dict:
-    """A small random problem with odd grid shapes (SPEC.md leaves none of them out): 0 to 300
+    """A small random problem with odd grid shapes, all inside SPEC.md's domain: 0 to 300
     tokens, 1 to 360 columns (windows wider than the grid included), 1 to 128 rows, windows 1
     to 9, up to 3 frames, NaN/Inf/on-axis points, tokens masked by ``valid``, one or several
-    images, and a fixed h_range (1, 2) now and then (expand it to (n_frames, 2) for the
-    kernel functions). Keys: check_pipeline's arguments (CPU tensors)."""
+    images, and now and then a fixed h_range (n_frames, 2), as the kernel functions take it.
+    Keys: the Warp tests' check_pipeline arguments (CPU tensors)."""
     g = torch.Generator().manual_seed(seed)
 
     def pick(options: list):
@@ -164,9 +164,11 @@ def random_small_problem(seed: int) -> dict:
     bad = torch.rand(n, generator=g) < pick([0.0, 0.2])
     points[bad, 0] = pick([math.nan, math.inf, 0.0])
     if pick([False, True]):
-        points[bad, 1] = 0.0  # with x = 0: rho = 0
+        points[bad, 1] = 0.0  # where x = 0 too: rho = 0
     n_frames = pick([1, 2, 3])
     fixed = pick([None, None, torch.tensor([[-0.5, 0.5]], dtype=torch.float64)])
+    if fixed is not None:
+        fixed = fixed.repeat(n_frames, 1)
     return {
         "points": points,
         "image_id": torch.randint(0, pick([1, 2, 6]), (n,), generator=g),

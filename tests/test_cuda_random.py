@@ -44,10 +44,9 @@ def _close(got: Tensor, ref: Tensor, tol: float, scale: Tensor, name: str) -> No
 def _reference_grid(seed: int):
     """(problem, cpu grid arguments, cuda grid arguments) with the cells checked."""
     c = random_small_problem(seed)
-    h_range = c["h_range"]
-    if h_range is not None:
-        h_range = h_range.expand(c["n_frames"], 2).contiguous()
-    args = (c["points"], c["frame_id"], c["valid"], h_range, c["n_frames"], c["n_theta"], c["n_h"])
+    args = tuple(
+        c[key] for key in ("points", "frame_id", "valid", "h_range", "n_frames", "n_theta", "n_h")
+    )
     ref_cell, ref_range = torch_ref.cylinder_bin(*args)
     got_cell, got_range = cuda_backend.cylinder_bin(
         *(a.to(DEV) if isinstance(a, Tensor) else a for a in args)

@@ -366,10 +366,7 @@ def test_edge_cases_match_reference(device, dtype, case):
 @pytest.mark.parametrize("seed", range(24))
 def test_random_small_grids_match_reference(device, seed):
     c = random_small_problem(seed)
-    for key in ("points", "image_id", "frame_id", "valid"):
-        c[key] = c[key].to(device)
-    if c["h_range"] is not None:
-        c["h_range"] = c["h_range"].expand(c["n_frames"], 2).to(device)
+    c = {key: val.to(device) if isinstance(val, torch.Tensor) else val for key, val in c.items()}
     check_pipeline(**c)
 
 
