@@ -394,7 +394,7 @@ def time_callable(
     for i in range(warmup):
         if i >= 2 and per_call is not None and per_call > 1.0:
             break
-        per_call = _timed_once(fn, device)
+        per_call = timed_once(fn, device)
         first_call = per_call if first_call is None else first_call
     if first_call is None or per_call is None:
         raise ValueError("time_callable: warmup must be >= 1 when first_call is not given")
@@ -412,11 +412,13 @@ def time_callable(
         synchronize(device)
         times = [start.elapsed_time(end) / 1e3 for start, end in events]
     else:
-        times = [_timed_once(fn, device) for _ in range(repeats)]
+        times = [timed_once(fn, device) for _ in range(repeats)]
     return Timing(times=times, first_call=first_call)
 
 
-def _timed_once(fn: Callable[[], Any], device: torch.device) -> float:
+def timed_once(fn: Callable[[], Any], device: torch.device) -> float:
+    """Seconds of one call of ``fn`` from an idle device to its completion (synchronised
+    before and after, perf_counter)."""
     synchronize(device)
     start = time.perf_counter()
     fn()

@@ -53,7 +53,7 @@ def host_us(fn: Callable[[], Any], calls: int = 200) -> float:
 def sync_wall_us(fn: Callable[[], Any], calls: int = 50) -> float:
     """Median wall time of one call from an idle GPU to its completion."""
     dev = torch.device("cuda")
-    return statistics.median(cm._timed_once(fn, dev) for _ in range(calls)) * 1e6
+    return statistics.median(cm.timed_once(fn, dev) for _ in range(calls)) * 1e6
 
 
 def main() -> None:

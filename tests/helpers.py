@@ -107,6 +107,23 @@ def dense_reference(
     return out, lse.T.contiguous()
 
 
+def assert_rel_close(
+    got: Tensor, ref: Tensor, tol: float, name: str, scale: Tensor | None = None
+) -> None:
+    """||got - ref|| <= tol * ||ref|| + 1e-12 (Frobenius, float64): the absolute slack covers a
+    reference that is rounding noise around an exact zero (one candidate: zero gradient).
+    With ``scale``: ||got - ref|| <= tol * max(||ref||, ||scale||), so results that cancel to
+    about zero (a query with one candidate has dq = 0) are measured against the size of what
+    they are made of (e.g. grad_out for the gradients)."""
+    diff = (got.double().cpu() - ref.double().cpu()).norm().item()
+    ref_norm = ref.double().norm().item()
+    if scale is None:
+        bound = tol * ref_norm + 1e-12
+    else:
+        bound = tol * max(ref_norm, scale.double().norm().item())
+    assert diff <= bound, f"{name}: error {diff:.3g} > {bound:.3g}"
+
+
 def rel_err(a: Tensor, b: Tensor) -> float:
     """Relative Frobenius error ||a - b|| / ||b|| in float64 (0 when both are 0)."""
     a, b = a.double().cpu(), b.double().cpu()

@@ -22,7 +22,7 @@ from torch import Tensor
 from crossdepth_ops.backends import cuda as cuda_backend
 from crossdepth_ops.backends import torch_ref
 
-from .helpers import random_small_problem
+from .helpers import assert_rel_close, random_small_problem
 from .test_cuda_backend import _assert_cells_match
 
 DEV = torch.device("cuda")
@@ -30,15 +30,6 @@ _REASON = cuda_backend.availability(DEV)
 pytestmark = [pytest.mark.cuda, pytest.mark.skipif(_REASON is not None, reason=str(_REASON))]
 
 SEEDS = range(24)
-
-
-def _close(got: Tensor, ref: Tensor, tol: float, scale: Tensor, name: str) -> None:
-    """||got - ref|| <= tol * max(||ref||, ||scale||) (Frobenius, float64): gradients that
-    cancel to about zero (a query with one candidate has dq = 0) are measured against the
-    size of what they are made of."""
-    diff = (got.double().cpu() - ref.double().cpu()).norm().item()
-    bound = tol * max(ref.double().norm().item(), scale.double().norm().item())
-    assert diff <= bound, f"{name}: error {diff:.3g} > {bound:.3g}"
 
 
 def _reference_grid(seed: int):
@@ -86,12 +77,14 @@ def test_random_small_problems_match_reference(seed):
     for dtype, tol in ((torch.float64, 1e-10), (torch.float32, 1e-5)):
         qd, kd, vd, god = (t.to(DEV, dtype) for t in (q, k, v, go))
         out, lse = cuda_backend.windowed_attention_fwd(qd, kd, vd, *cuda, scale)
-        _close(out, ref_out, tol, v, f"{dtype} out")
+        assert_rel_close(out, ref_out, tol, f"{dtype} out", scale=v)
         assert torch.equal(torch.isfinite(lse).cpu(), finite), f"{dtype} lse finiteness"
-        _close(lse.cpu()[finite], ref_lse[finite], tol, ref_lse[finite], f"{dtype} lse")
+        assert_rel_close(
+            lse.cpu()[finite], ref_lse[finite], tol, f"{dtype} lse", scale=ref_lse[finite]
+        )
         grads = cuda_backend.windowed_attention_bwd(god, qd, kd, vd, out, lse, *cuda, scale)
-        for name, g_, r, x in zip(("dq", "dk", "dv"), grads, ref_grads, (go,) * 3, strict=True):
-            _close(g_, r, tol, x, f"{dtype} {name}")
+        for name, g_, r in zip(("dq", "dk", "dv"), grads, ref_grads, strict=True):
+            assert_rel_close(g_, r, tol, f"{dtype} {name}", scale=go)
 
 
 @pytest.mark.parametrize("sorted_space", ["0", "1"])
@@ -119,11 +112,11 @@ def test_random_small_problems_tiled(seed, sorted_space, monkeypatch):
     assert torch.equal(torch.isfinite(lse).cpu(), finite), "lse finiteness"
     lse_err = (lse.cpu().double()[finite] - ref_lse[finite]).abs()
     assert lse_err.numel() == 0 or lse_err.max().item() <= 1e-3, "lse: a candidate set differs"
-    _close(out, ref_out, 2e-2, v64, "out")
+    assert_rel_close(out, ref_out, 2e-2, "out", scale=v64)
     empty = ~finite.any(1)
     assert not out.cpu()[empty].any(), "queries without candidates must give 0"
     grads = bwd(god, qd, kd, vd, out, lse, *cuda, scale)
     for name, g_, r in zip(("dq", "dk", "dv"), grads, ref_grads, strict=True):
-        _close(g_, r, 2e-2, go64, name)
+        assert_rel_close(g_, r, 2e-2, name, scale=go64)
     again = bwd(god, qd, kd, vd, out, lse, *cuda, scale)
     assert all(torch.equal(a, b) for a, b in zip(again, grads, strict=True)), "not bit-identical"

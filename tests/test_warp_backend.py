@@ -22,8 +22,8 @@ from crossdepth_ops.backends import torch_ref
 from crossdepth_ops.backends import warp as warp_backend
 from crossdepth_ops.rigs import make_rig
 
+from .helpers import assert_rel_close, random_rig_grid, random_small_problem
 from .helpers import grid_args as grid_arguments
-from .helpers import random_rig_grid, random_small_problem
 
 CPU = torch.device("cpu")
 pytestmark = pytest.mark.skipif(
@@ -48,13 +48,6 @@ DEVICES = _devices()
 
 
 # ----------------------------------------------------------------------------- comparisons
-
-
-def assert_rel_close(got: torch.Tensor, ref: torch.Tensor, tol: float, name: str) -> None:
-    """||got - ref|| <= tol * ||ref|| + 1e-12 (Frobenius, float64): the absolute slack covers a
-    reference that is rounding noise around an exact zero (one candidate: zero gradient)."""
-    diff = (got.double() - ref.double()).norm().item()
-    assert diff <= tol * ref.double().norm().item() + 1e-12, f"{name}: error {diff:.3g}"
 
 
 def _near_bin_edge(
