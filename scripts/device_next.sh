@@ -3,6 +3,7 @@
 #   bash scripts/device_next.sh full     # ~10 min: every strip/sorted variant, all tests, public
 #   bash scripts/device_next.sh medium   # ~7 min: main variants, all tests, public
 #   bash scripts/device_next.sh short    # ~4.5 min: 4x and 1M timings, the tiled/random tests
+#   bash scripts/device_next.sh tiny     # ~3 min: 4x and 1M timings, the forced-tiled tests
 # Each applies scripts/patches/strips-sorted.patch (while it exists), builds (sm_90), times the
 # kernels first (the numbers the patch is for), then runs the CUDA tests with the sanitizers
 # beside them, then (full, medium) scripts/profile_public.py. Files come back through
@@ -35,8 +36,15 @@ case $size in
         export TESTS="$all_tests -k (tiled)or(random)or(matches_reference)"
         after=""
         ;;
+    tiny)
+        limit=190
+        export CUDA_TIMING_CONFIGS=4x,1M CUDA_TIMING_VARIANTS=tiled_s1
+        export T_BUILD=90 T_TIMING=60 T_TEST=60 T_SANITIZE=40
+        export TESTS="$all_tests -k tiled"
+        after=""
+        ;;
     *)
-        echo "usage: device_next.sh full|medium|short"; exit 2 ;;
+        echo "usage: device_next.sh full|medium|short|tiny"; exit 2 ;;
 esac
 # The body runs under device_call.sh, which gives it a scratch $OUT and a time limit.
 body() {
