@@ -34,34 +34,20 @@ case $size in
         export T_BUILD=110 T_TIMING=90 T_TEST=110 T_SANITIZE=50
         # TESTS is split on spaces, so -k takes (a)or(b) without them.
         export TESTS="$all_tests -k (tiled)or(random)or(matches_reference)"
-        after=""
+        after=
         ;;
     tiny)
         limit=190
         export CUDA_TIMING_CONFIGS=4x,1M CUDA_TIMING_VARIANTS=tiled_s1
         export T_BUILD=90 T_TIMING=60 T_TEST=60 T_SANITIZE=40
         export TESTS="$all_tests -k tiled"
-        after=""
+        after=
         ;;
     *)
         echo "usage: device_next.sh full|medium|short|tiny"; exit 2 ;;
 esac
-# The body runs under device_call.sh, which gives it a scratch $OUT and a time limit.
-body() {
-    if [ -f "$patch_file" ]; then
-        patch -p1 --no-backup-if-mismatch < "$patch_file" > "$OUT/patch.log" 2>&1 \
-            || { echo "patch FAILED: $patch_file"; cat "$OUT/patch.log"; return 1; }
-        echo "applied $patch_file" >> "$OUT/summary.txt"
-    fi
-    bash scripts/device_run.sh build timing
-    OUT=$OUT/san bash scripts/device_run.sh sanitize > /dev/null 2>&1 &
-    bash scripts/device_run.sh test
-    wait
-    cat "$OUT/san/summary.txt"
-    # shellcheck disable=SC2086
-    [ -n "$after" ] && bash scripts/device_run.sh $after
-    return 0
-}
-export -f body
-export patch_file after
-exec bash scripts/device_call.sh "$limit" bash -c body
+# Patches (while the file exists), build and timing, then the tests with the sanitizers beside
+# them, then $after: scripts/device_patched.sh, under device_call.sh (scratch $OUT, time limit).
+PATCHES=$([ -f "$patch_file" ] && echo "$patch_file")
+export PATCHES FIRST_STAGES="build timing" AFTER_STAGES="$after"
+exec bash scripts/device_call.sh "$limit" bash scripts/device_patched.sh

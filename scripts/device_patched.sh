@@ -4,8 +4,9 @@
 # them, the kernel timings and the report (scripts/device_run.sh stages and variables).
 #   PATCHES="scripts/patches/a.patch scripts/patches/b.patch" bash scripts/device_patched.sh
 # Files: $OUT/run (tests, timing, report; device_run.sh's layout) and $OUT/san/run
-# (sanitizer logs), $OUT/summary.txt and $OUT/san/summary.txt. AFTER_STAGES: the stages after
-# the tests (default: timing bench).
+# (sanitizer logs), $OUT/summary.txt and $OUT/san/summary.txt. FIRST_STAGES: the stages before
+# the tests (default: build); AFTER_STAGES: the stages after them (default: timing bench; set
+# but empty: none).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-$PWD/benchmarks/out}
@@ -17,10 +18,12 @@ for p in ${PATCHES:-}; do
         echo "patch FAILED: $p" | tee -a "$OUT/summary.txt"; cat "$OUT/patch.log"; exit 1
     fi
 done
-bash scripts/device_run.sh build
+# shellcheck disable=SC2086
+bash scripts/device_run.sh ${FIRST_STAGES:-build}
 OUT=$OUT/san bash scripts/device_run.sh sanitize > /dev/null 2>&1 &
 bash scripts/device_run.sh test
 wait
 cat "$OUT/san/summary.txt"
+after=${AFTER_STAGES-timing bench}
 # shellcheck disable=SC2086
-bash scripts/device_run.sh ${AFTER_STAGES:-timing bench}
+[ -z "$after" ] || bash scripts/device_run.sh $after
