@@ -9,8 +9,12 @@ and the two forward kernels side by side (``fwd_warp_ms``: lane groups per (quer
 and the two backward kernels likewise (``bwd_warp_ms``, ``bwd_tiled_ms``; CROSSDEPTH_OPS_CUDA_BWD);
 below 1M also the warp kernels with the narrow lane choice (``fwd_warp_narrow_ms``,
 ``bwd_warp_narrow_ms``; CROSSDEPTH_OPS_CUDA_LANES=narrow, a no-op in builds without the choice),
-and the tiled kernels with one head per block (``fwd_tiled_h1_ms``, ``bwd_tiled_h1_ms``;
-CROSSDEPTH_OPS_CUDA_TILED_HEADS=1).
+the tiled kernels with one head per block (``fwd_tiled_h1_ms``, ``bwd_tiled_h1_ms``;
+CROSSDEPTH_OPS_CUDA_TILED_HEADS=1) and with strips of 1, 2, 4 and 8 cells (``fwd_tiled_s4_ms``
+...; CROSSDEPTH_OPS_CUDA_TILED_STRIP), and in sorted space (``*_tiled_sorted_ms``,
+CROSSDEPTH_OPS_CUDA_TILED_SORTED=1; with one head per block ``*_tiled_sorted_h1_ms``).
+CUDA_TIMING_CONFIGS and CUDA_TIMING_VARIANTS pick
+subsets.
 At 1M only the attention kernels are timed. The JSON is rewritten after every config.
 """
 
@@ -53,11 +57,23 @@ def bench(fn: Callable[[], object], iters: int = 200, warm: int = 20) -> float:
 # with the narrow lane choice (CROSSDEPTH_OPS_CUDA_LANES=narrow; the same as "warp" in builds
 # without the wide lane groups); "tiled_h1" the tiled kernels with one head per block
 # (CROSSDEPTH_OPS_CUDA_TILED_HEADS=1, the block layout before change 6).
-VARIANTS = {
+# "tiled_s<S>" the tiled kernels with strips of S cells (CROSSDEPTH_OPS_CUDA_TILED_STRIP=S;
+# "tiled" is the automatic width). CUDA_TIMING_VARIANTS (comma-separated names) times a subset;
+# "warp" and "tiled" always run (the relative differences compare them).
+ALL_VARIANTS = {
     "warp": {},
     "warp_narrow": {"CROSSDEPTH_OPS_CUDA_LANES": "narrow"},
     "tiled": {},
     "tiled_h1": {"CROSSDEPTH_OPS_CUDA_TILED_HEADS": "1"},
+    **{f"tiled_s{s}": {"CROSSDEPTH_OPS_CUDA_TILED_STRIP": str(s)} for s in (1, 2, 4, 8)},
+    "tiled_sorted": {"CROSSDEPTH_OPS_CUDA_TILED_SORTED": "1"},
+    "tiled_sorted_h1": {"CROSSDEPTH_OPS_CUDA_TILED_SORTED": "1",
+                        "CROSSDEPTH_OPS_CUDA_TILED_HEADS": "1"},
+}
+_chosen = os.environ.get("CUDA_TIMING_VARIANTS")
+VARIANTS = {
+    name: env for name, env in ALL_VARIANTS.items()
+    if _chosen is None or name in ("warp", "tiled") or name in _chosen.split(",")
 }
 
 

@@ -8,6 +8,7 @@
 #include <cstdint>
 #include <optional>
 #include <tuple>
+#include <vector>
 
 namespace crossdepth_ops {
 
@@ -42,8 +43,14 @@ std::tuple<at::Tensor, at::Tensor> windowed_attention_fwd_tiled_cuda(
     const at::Tensor& image_id, const at::Tensor& order, const at::Tensor& offsets,
     int64_t n_theta, int64_t n_h, int64_t window, bool exclude_same_image, double scale);
 
-// The tensor-core backward (csrc/cuda/windowed_attention_bwd_tiled.cu), experimental:
-// windowed_attention_bwd_cuda calls it only when CROSSDEPTH_OPS_CUDA_BWD=tiled.
+// The launch layout the tiled kernels take for T tokens of H heads of dim C on this grid
+// (csrc/cuda/tile.cuh tiled_layout, environment overrides included): {cells per strip S,
+// heads per block G, number of strips}. For tests and benchmarks; no tensors, no device.
+std::vector<int64_t> tiled_layout_cuda(int64_t T, int64_t H, int64_t C, int64_t n_theta,
+                                       int64_t n_h, int64_t window, int64_t n_frames);
+
+// The tensor-core backward (csrc/cuda/windowed_attention_bwd_tiled.cu): windowed_attention_bwd_cuda
+// calls it by the forward's rule (see there), and it is registered on its own.
 std::tuple<at::Tensor, at::Tensor, at::Tensor> windowed_attention_bwd_tiled_cuda(
     const at::Tensor& grad_out, const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
     const at::Tensor& out, const at::Tensor& lse, const at::Tensor& cell,

@@ -35,6 +35,10 @@ TORCH_LIBRARY_FRAGMENT(crossdepth_ops, m) {
       "Tensor out, Tensor lse, Tensor cell, Tensor image_id, Tensor order, Tensor offsets, "
       "int n_theta, int n_h, int window, bool exclude_same_image, float scale) "
       "-> (Tensor, Tensor, Tensor)");
+  m.def(
+      "cuda_tiled_layout(int T, int H, int C, int n_theta, int n_h, int window, int n_frames) "
+      "-> int[]",
+      &crossdepth_ops::tiled_layout_cuda);
 }
 
 TORCH_LIBRARY_IMPL(crossdepth_ops, CUDA, m) {

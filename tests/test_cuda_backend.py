@@ -607,14 +607,16 @@ def _dense_fwd(q: Tensor, k: Tensor, v: Tensor, mask: Tensor) -> tuple[Tensor, T
 
 
 def _dense_grid(
-    n: int, n_theta: int, n_h: int, window: int, n_images: int, seed: int, invalid: float = 0.05
+    n: int, n_theta: int, n_h: int, window: int, n_images: int, seed: int, invalid: float = 0.05,
+    n_frames: int = 1,
 ) -> CylinderGrid:
     """A grid of random cells with many tokens per cell (multi-tile queries, multi-chunk keys)."""
     g = torch.Generator().manual_seed(seed)
-    cell = torch.randint(0, n_theta * n_h, (n,), generator=g)
+    cell = torch.randint(0, n_frames * n_theta * n_h, (n,), generator=g)
     cell[torch.rand(n, generator=g) < invalid] = -1
     image_id = torch.randint(0, n_images, (n,), generator=g)
-    return grid_from_cells(cell, image_id, n_theta=n_theta, n_h=n_h, window=window, device=DEV)
+    return grid_from_cells(cell, image_id, n_theta=n_theta, n_h=n_h, window=window,
+                           n_frames=n_frames, device=DEV)
 
 
 def _check_tiled(
@@ -845,3 +847,132 @@ def test_auto_backward_is_tiled_for_large_windows_only(monkeypatch):
         forced = _fwd_bwd(q, k, v, grid, go, "cuda")
         for a, f in zip(auto[2:], forced[2:], strict=True):
             assert torch.equal(a, f), expected
+
+
+# ---------------------------------------------------------------------------------------
+# strips of cells in the tiled kernels (tile::tiled_layout, CROSSDEPTH_OPS_CUDA_TILED_STRIP)
+# ---------------------------------------------------------------------------------------
+STRIP_GRIDS = [
+    # n, n_theta, n_h, window, n_frames, dim, heads
+    (1500, 40, 4, 5, 1, 48, 4),  # about 9 tokens per cell
+    (700, 13, 3, 3, 2, 32, 2),  # rows of 13 cells (strips of 3 end with one of 1), 2 frames
+    (900, 9, 2, 7, 1, 64, 3),  # S + 2r > n_theta beyond S = 3: clamped
+    (400, 30, 5, 5, 1, 16, 1),  # under 3 tokens per cell: many empty strips and skipped chunks
+]
+
+
+@pytest.mark.parametrize("sorted_space", ["0", "1"])
+@pytest.mark.parametrize(("n", "n_theta", "n_h", "window", "n_frames", "dim", "heads"),
+                         STRIP_GRIDS)
+def test_tiled_strips_match_reference(monkeypatch, n, n_theta, n_h, window, n_frames, dim,
+                                      heads, sorted_space):
+    """The tiled forward and backward with every strip width (1, 2, 3, 4, 8, 16 cells,
+    clamped where a strip's window would meet itself around the cylinder), in token and in
+    sorted space (CROSSDEPTH_OPS_CUDA_TILED_SORTED), match the reference, with and without the
+    same-image exclusion, and are bit-identical run to run."""
+    fwd, bwd = _tiled_or_skip(), _tiled_bwd_or_skip()
+    monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_SORTED", sorted_space)
+    grid = _dense_grid(n, n_theta, n_h, window, n_images=3, seed=n + dim, n_frames=n_frames)
+    no_excl = dataclasses.replace(grid, exclude_same_image=False)
+    for g_, strips in ((grid, ("1", "2", "3", "4", "8", "16")), (no_excl, ("1", "4"))):
+        mask = _dense_mask(g_)
+        for strip in strips:
+            monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_STRIP", strip)
+            _check_tiled(fwd, g_, heads, dim, torch.bfloat16, n)
+            _check_tiled_bwd(bwd, g_, heads, dim, torch.bfloat16, n,
+                             lambda q, k, v, go, m=mask: _dense_lowp_grads(q, k, v, m, go))
+
+
+def test_tiled_strips_heads_per_block_bit_identical(monkeypatch):
+    """With strips (S = 4), every heads-per-block layout gives bit-identical results."""
+    fwd, bwd = _tiled_or_skip(), _tiled_bwd_or_skip()
+    grid = _dense_grid(1200, 24, 4, 5, n_images=3, seed=77)
+    q, k, v = _qkv(grid.n_tokens, 5, 48, torch.bfloat16, 78)
+    go = torch.randn_like(q)
+    scale = 48**-0.5
+    monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_STRIP", "4")
+    results = {}
+    for g_ in ("1", "2", "4"):
+        monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_HEADS", g_)
+        out, lse = fwd(q, k, v, *grid_args(grid), scale)
+        results[g_] = (out, lse, *bwd(go, q, k, v, out, lse, *grid_args(grid), scale))
+    for g_ in ("2", "4"):
+        for name, a, b in zip(("out", "lse", "dq", "dk", "dv"), results[g_], results["1"],
+                              strict=True):
+            assert torch.equal(a, b), f"{name}: {g_} heads per block differ from 1"
+
+
+def _layout_op():
+    op = getattr(torch.ops.crossdepth_ops, "cuda_tiled_layout", None)
+    if op is None:
+        pytest.skip("the extension was built without cuda_tiled_layout")
+    return op
+
+
+@pytest.mark.parametrize(
+    ("tokens", "n_theta", "n_h", "window", "env", "expected"),
+    [
+        (5_760, 360, 128, 5, None, (8, 4, 45 * 128)),  # paper: 0.125 tokens per cell
+        (92_160, 360, 128, 5, None, (4, 4, 90 * 128)),  # 4x: 2 per cell
+        (1_044_480, 360, 128, 5, None, (1, 2, 360 * 128)),  # 1M: 22.7 per cell
+        (4_000_000, 360, 128, 5, None, (1, 1, 360 * 128)),
+        (10, 9, 2, 7, None, (3, 4, 3 * 2)),  # S + 2r <= n_theta: 8 clamped to 3 (3 + 6 <= 9)
+        (10, 3, 2, 5, None, (1, 4, 3 * 2)),  # no strip fits: 1
+        (100, 3, 2, 5, None, (1, 2, 3 * 2)),  # 17 per cell: two tiles, G = 2
+        (92_160, 360, 128, 5, "16", (16, 2, 23 * 128)),  # forced; 360 = 22 x 16 + 8
+        (92_160, 13, 4, 5, "16", (9, 1, 2 * 4)),  # forced, clamped to 13 - 4
+    ],
+)
+def test_tiled_layout_follows_mean_occupancy(monkeypatch, tokens, n_theta, n_h, window, env,
+                                             expected):
+    """Strip width S: the largest of 8, 4, 2 with at most 8 tokens per strip on average (else
+    1), at most n_theta - 2r; heads per block G from the tiles per strip (8 heads, C = 48)."""
+    op = _layout_op()
+    monkeypatch.delenv("CROSSDEPTH_OPS_CUDA_TILED_HEADS", raising=False)
+    if env is None:
+        monkeypatch.delenv("CROSSDEPTH_OPS_CUDA_TILED_STRIP", raising=False)
+    else:
+        monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_STRIP", env)
+    assert tuple(op(tokens, 8, 48, n_theta, n_h, window, 1)) == expected
+
+
+@pytest.mark.parametrize("n", [100, 200, 400, 1000])
+def test_tiled_kernels_take_the_layout(monkeypatch, n):
+    """Unset, the tiled forward and backward run the strip width cuda_tiled_layout reports:
+    bit for bit the results of forcing that width."""
+    fwd, bwd, layout = _tiled_or_skip(), _tiled_bwd_or_skip(), _layout_op()
+    grid = _dense_grid(n, 100, 1, 5, n_images=3, seed=n, invalid=0.0)
+    q, k, v = _qkv(grid.n_tokens, 2, 32, torch.bfloat16, n)
+    go = torch.randn_like(q)
+    scale = 32**-0.5
+    monkeypatch.delenv("CROSSDEPTH_OPS_CUDA_TILED_STRIP", raising=False)
+    strip = layout(n, 2, 32, 100, 1, 5, 1)[0]
+
+    def run():
+        out, lse = fwd(q, k, v, *grid_args(grid), scale)
+        return (out, lse, *bwd(go, q, k, v, out, lse, *grid_args(grid), scale))
+
+    auto = run()
+    monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_STRIP", str(strip))
+    forced = run()
+    for name, a, b in zip(("out", "lse", "dq", "dk", "dv"), auto, forced, strict=True):
+        assert torch.equal(a, b), f"{name}: auto differs from S = {strip}"
+
+
+@pytest.mark.parametrize("dtype", LOW)
+def test_tiled_sorted_space_matches_token_space_on_rigs(monkeypatch, rig_grid, dtype):
+    """Sorted space changes where the rows are read from, not the arithmetic: forward and
+    backward bit-identical to token space on the rigs."""
+    fwd, bwd = _tiled_or_skip(), _tiled_bwd_or_skip()
+    q, k, v = _qkv(rig_grid.n_tokens, 8, 48, dtype, 19)
+    go = torch.randn_like(q)
+    scale = 48**-0.5
+    results = {}
+    for sorted_space in ("0", "1"):
+        monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_SORTED", sorted_space)
+        out, lse = fwd(q, k, v, *grid_args(rig_grid), scale)
+        results[sorted_space] = (out, lse, *bwd(go, q, k, v, out, lse, *grid_args(rig_grid),
+                                                scale))
+    for name, a, b in zip(("out", "lse", "dq", "dk", "dv"), results["1"], results["0"],
+                          strict=True):
+        assert torch.equal(a, b), f"{name}: sorted space differs from token space"

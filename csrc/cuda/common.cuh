@@ -164,12 +164,11 @@ __device__ __forceinline__ WindowRows window_rows(int64_t cell, const WindowGeom
 }
 
 // Calls fn(begin, end) for each contiguous range [begin, end) of SORTED positions that
-// makes up the window of `cell` (on the grid), in canonical order (WindowRows).
+// makes up the window rows `w`, in canonical order (rows ascending, part 0 before part 1).
 template <typename Fn>
-__device__ __forceinline__ void for_each_window_range(int64_t cell, const WindowGeom& g,
-                                                      const int64_t* __restrict__ offsets,
-                                                      Fn&& fn) {
-  const WindowRows w = window_rows(cell, g);
+__device__ __forceinline__ void for_each_row_range(const WindowRows& w,
+                                                   const int64_t* __restrict__ offsets,
+                                                   Fn&& fn) {
   for (int64_t i = 0; i < w.n_rows; ++i) {
     for (int part = 0; part < (w.wraps() ? 2 : 1); ++part) {
       int64_t begin, end;
@@ -177,6 +176,19 @@ __device__ __forceinline__ void for_each_window_range(int64_t cell, const Window
       fn(begin, end);
     }
   }
+}
+
+// for_each_row_range over the window of `cell` (on the grid).
+template <typename Fn>
+__device__ __forceinline__ void for_each_window_range(int64_t cell, const WindowGeom& g,
+                                                      const int64_t* __restrict__ offsets,
+                                                      Fn&& fn) {
+  for_each_row_range(window_rows(cell, g), offsets, fn);
+}
+
+// u of a cell on the grid (its column, cell mod n_theta), in 32-bit division where it fits.
+__device__ __forceinline__ int64_t cell_column(int64_t cell, int64_t n_theta) {
+  return cell - div_nonneg(cell, n_theta) * n_theta;
 }
 
 // Calls fn(s) for every candidate token s of a query with cell `cell` (on the grid) and camera

@@ -79,14 +79,46 @@ __device__ __forceinline__ void mma_16816(float (&d)[4], const uint32_t (&a)[4],
 //   B (16 x 8):  b[0] = (2tig..2tig+1, gid), b[1] = (8+2tig..8+2tig+1, gid);
 //   D (16 x 8):  d[0..1] = (gid, 2tig..2tig+1), d[2..3] = (gid+8, 2tig..2tig+1).
 
-// Thread 0 writes the window of `cell` as non-empty ranges of sorted positions: range i is
+// A block's strip: `n` consecutive cells of one grid row (same frame and v), c0 the first.
+// Strips of S cells tile every row from u = 0 (the last one shorter where S does not divide
+// n_theta); S = 1 is one cell per block. All queries of a strip share one window: the rows
+// v - r .. v + r, columns a .. a + len - 1 (mod n_theta) with a = u0 - r and len the cell
+// window's columns plus n - 1; the host keeps len <= n_theta (tiled_layout), so the strip
+// window never meets itself around the cylinder.
+struct Strip {
+  int64_t c0;
+  int n;
+};
+
+__device__ __forceinline__ Strip strip_of(int64_t b, int S, int64_t strips_per_row,
+                                          const WindowGeom& g) {
+  const int64_t row = div_nonneg(b, strips_per_row);
+  const int64_t u0 = (b - row * strips_per_row) * S;
+  const int64_t left = g.n_theta - u0;
+  return Strip{row * g.n_theta + u0, static_cast<int>(left < S ? left : S)};
+}
+
+// The window rows of a strip (WindowRows of its first cell, widened by n - 1 columns).
+__device__ __forceinline__ WindowRows strip_rows(const Strip& st, const WindowGeom& g) {
+  WindowRows w = window_rows(st.c0, g);
+  w.len += st.n - 1;
+  return w;
+}
+
+// Columns per row of one cell's window (the window_rows len; 2r + 1 where n_theta > 2r).
+__device__ __forceinline__ int cell_window_len(const WindowGeom& g) {
+  const int64_t d_hi = g.r < g.n_theta - g.r - 1 ? g.r : g.n_theta - g.r - 1;
+  return static_cast<int>(d_hi + g.r + 1);
+}
+
+// Thread 0 writes the window `w` as non-empty ranges of sorted positions: range i is
 // [begin[i], begin[i] + start[i + 1] - start[i]), start[0] = 0; returns (via *n) their count.
-__device__ __forceinline__ void window_ranges(int64_t cell, const WindowGeom& g,
+__device__ __forceinline__ void window_ranges(const WindowRows& w,
                                               const int64_t* __restrict__ offsets,
                                               int64_t* begin, int64_t* start, int* n) {
   int count = 0;
   start[0] = 0;
-  for_each_window_range(cell, g, offsets, [&](int64_t b, int64_t e) {
+  for_each_row_range(w, offsets, [&](int64_t b, int64_t e) {
     if (e > b) {
       begin[count] = b;
       start[count + 1] = start[count] + (e - b);
@@ -94,6 +126,22 @@ __device__ __forceinline__ void window_ranges(int64_t cell, const WindowGeom& g,
     }
   });
   *n = count;
+}
+
+// A key of column x (strip coordinates: (u - a) mod n_theta) is in the window of a row of
+// strip cell i exactly when 0 <= x - i < len1 (len1 = cell_window_len): one unsigned compare.
+// Absent keys and rows carry columns that fail it for every partner (kNoKeyCol, kNoRowCol).
+constexpr int kNoKeyCol = -(1 << 20);
+constexpr int kNoRowCol = 1 << 29;
+__device__ __forceinline__ bool in_strip_window(int key_col, int row_col, int len1) {
+  return static_cast<unsigned>(key_col - row_col) < static_cast<unsigned>(len1);
+}
+
+// Column u (in [0, n_theta)) in strip coordinates: (u - a) mod n_theta, a the strip window's
+// first column.
+__device__ __forceinline__ int strip_column(int64_t u, int64_t a, int64_t n_theta) {
+  const int64_t x = u - a;  // in (-n_theta, n_theta)
+  return static_cast<int>(x < 0 ? x + n_theta : x);
 }
 
 // Sorted position of the idx-th key of the window (idx < start[n]).
@@ -110,7 +158,7 @@ __device__ __forceinline__ int64_t window_position(int64_t idx, const int64_t* b
 template <int C>
 constexpr int kLd = C + 8;
 
-// The block of an off-grid "cell" (blockIdx.x == n_cells) zeroes, for head h, the rows
+// The block past the last strip (blockIdx.x == n_strips) zeroes, for head h, the rows
 // (s * H + h) * C of a (and of b when not null) of the tokens sorted past offsets[n_cells],
 // and sets lse[s * H + h] = -inf when lse is not null.
 template <typename scalar_t, int C>
@@ -131,16 +179,19 @@ __device__ __forceinline__ void zero_off_grid(const int64_t* __restrict__ offset
 }
 
 // This thread's two rows (gid and gid + 8) of the warp's 16 tokens at sorted positions
-// w0 .. w0 + 15 (rows at or past `end`, or of an inactive warp, are not ok).
+// w0 .. w0 + 15 (rows at or past `end`, or of an inactive warp, are not ok): token, camera and
+// strip cell index col = cell - c0 (kNoRowCol where not ok).
 struct RowTokens {
   int64_t tok[2];
   int64_t img[2];
+  int col[2];
   bool ok[2];
 };
 
 __device__ __forceinline__ RowTokens row_tokens(int64_t w0, int64_t end, bool active, int gid,
                                                 const int64_t* __restrict__ order,
-                                                const int64_t* __restrict__ image_id) {
+                                                const int64_t* __restrict__ image_id,
+                                                const int64_t* __restrict__ cell, int64_t c0) {
   RowTokens rt;
 #pragma unroll
   for (int r = 0; r < 2; ++r) {
@@ -148,8 +199,40 @@ __device__ __forceinline__ RowTokens row_tokens(int64_t w0, int64_t end, bool ac
     rt.ok[r] = active && p < end;
     rt.tok[r] = rt.ok[r] ? order[p] : 0;
     rt.img[r] = rt.ok[r] ? image_id[rt.tok[r]] : std::numeric_limits<int64_t>::min();
+    rt.col[r] = rt.ok[r] ? static_cast<int>(cell[rt.tok[r]] - c0) : kNoRowCol;
   }
   return rt;
+}
+
+// rt's tokens read again from `order` (after the key loop: two loads per thread cost less
+// than holding four registers across the loop, where the C = 48 forward spills).
+__device__ __forceinline__ void reload_row_tokens(RowTokens& rt, int64_t w0, int gid,
+                                                  const int64_t* __restrict__ order) {
+#pragma unroll
+  for (int r = 0; r < 2; ++r) rt.tok[r] = rt.ok[r] ? order[w0 + gid + 8 * r] : 0;
+}
+
+// The candidate bits of this thread's 32 score entries of a chunk (bit nt * 4 + e: D entry e
+// of n-tile nt, row gid + 8 (e >> 1), key nt * 8 + 2 tig + (e & 1)): in the row's strip window
+// and (with exclude_same_image) of another camera. Zero on every lane of a warp means the
+// chunk adds nothing to the warp's rows, and the warp skips it (bit-identically: its
+// softmax and gradient terms would all be exact zeros).
+__device__ __forceinline__ uint32_t chunk_mask(const RowTokens& rt, const int* sCol,
+                                               const int64_t* sImg, int len1,
+                                               bool exclude_same_image, int tig) {
+  uint32_t bits = 0u;
+#pragma unroll
+  for (int nt = 0; nt < kKeyChunk / 8; ++nt) {
+#pragma unroll
+    for (int e = 0; e < 4; ++e) {
+      const int r = e >> 1;
+      const int key = nt * 8 + 2 * tig + (e & 1);
+      const bool ok = in_strip_window(sCol[key], rt.col[r], len1) &&
+                      !(exclude_same_image && sImg[key] == rt.img[r]);
+      bits |= (ok ? 1u : 0u) << (nt * 4 + e);
+    }
+  }
+  return bits;
 }
 
 // A block's work units with G heads per block: (16-row tile, head) pairs of the cell's rows
@@ -193,17 +276,95 @@ __device__ __forceinline__ void load_a(const scalar_t* __restrict__ x, const Row
 }
 
 // Thread tid < kKeyChunk: the token of window position k0 + tid (-1 past n_keys) into
-// sTok[tid] and its image (INT64_MIN for none) into sImg[tid]; returns the token.
+// sTok[tid], its image (INT64_MIN for none) into sImg[tid] and its column in strip coordinates,
+// (u - a) mod n_theta, into sCol[tid] (kNoKeyCol for none); returns the token.
 __device__ __forceinline__ int64_t stage_chunk_token(int tid, int64_t k0, int64_t n_keys,
                                                      const int64_t* __restrict__ order,
                                                      const int64_t* __restrict__ image_id,
+                                                     const int64_t* __restrict__ cell,
                                                      const int64_t* begin, const int64_t* start,
-                                                     int64_t* sTok, int64_t* sImg) {
+                                                     int64_t a, int64_t n_theta, int64_t* sTok,
+                                                     int64_t* sImg, int* sCol) {
   const int64_t idx = k0 + tid;
   const int64_t s = idx < n_keys ? order[window_position(idx, begin, start)] : -1;
   sTok[tid] = s;
-  sImg[tid] = s >= 0 ? image_id[s] : std::numeric_limits<int64_t>::min();
+  if (s >= 0) {
+    const int col = strip_column(cell_column(cell[s], n_theta), a, n_theta);
+    sImg[tid] = image_id[s];
+    sCol[tid] = col;
+  } else {
+    sImg[tid] = std::numeric_limits<int64_t>::min();
+    sCol[tid] = kNoKeyCol;
+  }
   return s;
+}
+
+// ------------------------------------------------------------------------- sorted space
+// Optionally (tiled_sorted), the chunk side of a tiled kernel (K and V; Q and dO in the
+// dK/dV pass) and the tokens' camera, column and, for the dK/dV pass, lse and D are gathered
+// into bucket order once per call (sorted_gather below). A chunk's rows then load from their
+// sorted positions p (contiguous runs along the window's ranges) instead of through
+// order[p]: tokens and rows stage in parallel, one dependent load and one barrier fewer per
+// chunk. Costs two (T, H, C) temporaries per launch.
+struct SortedSide {
+  const int64_t* img;   // (T,) image_id[order[p]]; null: token mode (nothing gathered)
+  const int* col;       // (T,) u = cell mod n_theta of order[p] (0 for invalid tokens)
+  const float* lse;     // (T, H) lse[order[p]] (the dK/dV pass), else null
+  const float* delta;   // (T, H) D[order[p]] (the dK/dV pass), else null
+};
+
+// Thread tid < kKeyChunk, sorted space: the sorted position of window key k0 + tid (-1 past
+// n_keys) into sTok[tid] (only its sign is read), its camera and strip column as
+// stage_chunk_token; returns the position.
+__device__ __forceinline__ int64_t stage_chunk_token_sorted(int tid, int64_t k0, int64_t n_keys,
+                                                            const SortedSide& sd,
+                                                            const int64_t* begin,
+                                                            const int64_t* start, int64_t a,
+                                                            int64_t n_theta, int64_t* sTok,
+                                                            int64_t* sImg, int* sCol) {
+  const int64_t idx = k0 + tid;
+  const int64_t p = idx < n_keys ? window_position(idx, begin, start) : -1;
+  sTok[tid] = p;
+  if (p >= 0) {
+    const int col = strip_column(sd.col[p], a, n_theta);
+    sImg[tid] = sd.img[p];
+    sCol[tid] = col;
+  } else {
+    sImg[tid] = std::numeric_limits<int64_t>::min();
+    sCol[tid] = kNoKeyCol;
+  }
+  return p;
+}
+
+// The whole block, sorted space: stage_chunk_rows from the gathered ys1, ys2 at the sorted
+// positions of window keys k0 .. k0 + 63, each thread finding its keys' positions itself
+// (no staged token needed first).
+template <typename scalar_t, int C, int G>
+__device__ __forceinline__ void stage_chunk_rows_sorted(int64_t k0, int64_t n_keys,
+                                                        const int64_t* begin,
+                                                        const int64_t* start,
+                                                        const scalar_t* __restrict__ ys1,
+                                                        const scalar_t* __restrict__ ys2,
+                                                        int64_t H, int64_t h0, int n_heads,
+                                                        scalar_t* sY1, scalar_t* sY2) {
+  constexpr int VPR = C / 8;
+  constexpr int VPK = G * VPR;
+  for (int i = threadIdx.x; i < kKeyChunk * VPK; i += kTileThreads) {
+    const int key = i / VPK;
+    const int hh = (i % VPK) / VPR;
+    const int vec = i % VPR;
+    const int64_t idx = k0 + key;
+    uint4 u1 = make_uint4(0u, 0u, 0u, 0u), u2 = make_uint4(0u, 0u, 0u, 0u);
+    if (idx < n_keys && hh < n_heads) {
+      const int64_t p = window_position(idx, begin, start);
+      const int64_t base = (p * H + h0 + hh) * C + vec * 8;
+      u1 = *reinterpret_cast<const uint4*>(ys1 + base);
+      u2 = *reinterpret_cast<const uint4*>(ys2 + base);
+    }
+    const int dst = (hh * kKeyChunk + key) * kLd<C> + vec * 8;
+    *reinterpret_cast<uint4*>(sY1 + dst) = u1;
+    *reinterpret_cast<uint4*>(sY2 + dst) = u2;
+  }
 }
 
 // The whole block: for heads h0 .. h0 + n_heads - 1 (n_heads <= G), rows (s * H + h) * C of y1
@@ -422,22 +583,50 @@ inline void allow_dynamic_smem(Kernel kernel, size_t bytes, int device,
   done.fetch_or(bit, std::memory_order_relaxed);
 }
 
+// Cells per strip S of the tiled kernels (forward and both backward passes; see Strip). A
+// block takes one strip, so S cells share one staged window: (S + 2r)(2r + 1) window cells
+// instead of S (2r + 1)^2, and a strip of S sparse cells fills 16-row tiles that one cell
+// would leave mostly empty. S from the mean occupancy T / n_cells (host values, no sync): the
+// largest of 8, 4, 2 whose strips hold at most 8 tokens on average, else 1; a strip's window
+// must fit around the cylinder (S + 2r <= n_theta), else S = 1.
+// CROSSDEPTH_OPS_CUDA_TILED_STRIP=1..16 forces one (tests, benchmarks; read on every call,
+// clamped to what fits). Results depend on S only through the order of the window's keys in
+// the online softmax (within the low-precision tolerance; deterministic for each S).
+inline int tiled_strip_cells(int64_t T, const WindowGeom& g) {
+  int strip = 1;
+  const char* env = std::getenv("CROSSDEPTH_OPS_CUDA_TILED_STRIP");
+  const int forced = env != nullptr ? std::atoi(env) : 0;
+  if (forced >= 1 && forced <= 16) {
+    strip = forced;
+  } else if (g.n_cells > 0) {
+    for (int s = 8; s >= 2; s /= 2) {
+      if (T * s <= 8 * g.n_cells) {
+        strip = s;
+        break;
+      }
+    }
+  }
+  while (strip > 1 && strip + 2 * g.r > g.n_theta) --strip;
+  return strip;
+}
+
 // Heads per block G (1, 2 or 4) of the tiled kernels (forward and both backward passes). A
-// block's 4 warps take (16-row tile, head) units; with G heads a cell of up to 64 / G tokens
+// block's 4 warps take (16-row tile, head) units; with G heads a strip of up to 64 / G tokens
 // keeps all 4 warps busy and stages each chunk's tokens once for G heads instead of once per
-// head. G is set from the mean occupancy T / n_cells (host values, no sync): 4 when a cell's
-// tokens fit one tile, 2 for two, else 1; no more than H needs, and at most 2 for C > 64
-// (shared memory). The result does not depend on G (same chunks, same order, same arithmetic
-// per row and head). CROSSDEPTH_OPS_CUDA_TILED_HEADS=1|2|4 forces one (tests, benchmarks;
-// read on every call).
-inline int tiled_heads_per_block(int64_t T, int64_t H, int64_t C, int64_t n_cells) {
+// head. G is set from the mean strip occupancy S T / n_cells (host values, no sync): 4 when a
+// strip's tokens fit one tile, 2 for two, else 1; no more than H needs, and at most 2 for
+// C > 64 (shared memory). The result does not depend on G (same chunks, same order, same
+// arithmetic per row and head). CROSSDEPTH_OPS_CUDA_TILED_HEADS=1|2|4 forces one (tests,
+// benchmarks; read on every call).
+inline int tiled_heads_per_block(int64_t T, int64_t H, int64_t C, int64_t n_cells, int strip) {
   int heads = 1;
   const char* env = std::getenv("CROSSDEPTH_OPS_CUDA_TILED_HEADS");
   if (env != nullptr && (std::strcmp(env, "1") == 0 || std::strcmp(env, "2") == 0 ||
                          std::strcmp(env, "4") == 0)) {
     heads = env[0] - '0';
   } else if (n_cells > 0) {
-    const int64_t tiles = (T + n_cells * kRowsPerWarp - 1) / (n_cells * kRowsPerWarp);
+    const int64_t tiles =
+        (T * strip + n_cells * kRowsPerWarp - 1) / (n_cells * kRowsPerWarp);
     heads = tiles <= 1 ? 4 : tiles == 2 ? 2 : 1;
     while (heads > 1 && heads / 2 >= H) heads /= 2;  // no block of mostly absent heads
   }
@@ -445,16 +634,50 @@ inline int tiled_heads_per_block(int64_t T, int64_t H, int64_t C, int64_t n_cell
   return heads;
 }
 
-// Calls fn(std::integral_constant<int, G>) for the tiled kernels' heads per block G
-// (tiled_heads_per_block) on T tokens of H heads of dim C over n_cells cells.
+// The launch layout of the tiled kernels: S cells per strip, strips per grid row, strips in
+// all (blocks along x, plus one block for the tokens off the grid) and G heads per block.
+struct TiledLayout {
+  int strip;
+  int64_t strips_per_row;
+  int64_t n_strips;
+  int heads;
+};
+
+inline TiledLayout tiled_layout(int64_t T, int64_t H, int64_t C, const WindowGeom& g) {
+  TiledLayout l{};
+  l.strip = tiled_strip_cells(T, g);
+  l.strips_per_row = (g.n_theta + l.strip - 1) / l.strip;
+  l.n_strips = g.n_cells / g.n_theta * l.strips_per_row;
+  l.heads = tiled_heads_per_block(T, H, C, g.n_cells, l.strip);
+  return l;
+}
+
+// Calls fn(std::integral_constant<int, G>) for the layout's heads per block G.
 template <typename Fn>
-void dispatch_tile_heads(int64_t T, int64_t H, int64_t C, int64_t n_cells, Fn&& fn) {
-  switch (tiled_heads_per_block(T, H, C, n_cells)) {
+void dispatch_tile_heads(const TiledLayout& layout, Fn&& fn) {
+  switch (layout.heads) {
     case 4: return fn(std::integral_constant<int, 4>{});
     case 2: return fn(std::integral_constant<int, 2>{});
     default: return fn(std::integral_constant<int, 1>{});
   }
 }
+
+// Whether the tiled kernels run in sorted space (SortedSide): CROSSDEPTH_OPS_CUDA_TILED_SORTED
+// = 1 on, 0 off (read on every call); unset: off.
+inline bool tiled_sorted() {
+  const char* env = std::getenv("CROSSDEPTH_OPS_CUDA_TILED_SORTED");
+  return env != nullptr && std::strcmp(env, "1") == 0;
+}
+
+// The gathers of sorted space, one launch on the current stream: for every sorted position
+// p < T, ys1[p] = y1[order[p]] and ys2[p] = y2[order[p]] ((T, H, C) rows, 16-byte aligned,
+// C % 8 == 0), and, where the outputs are defined, img[p], col[p] (cell mod n_theta, 0 for
+// invalid tokens), lse_s[p] and delta_s[p] ((T, H) rows).
+void sorted_gather(const at::Tensor& y1, const at::Tensor& y2, const at::Tensor& order,
+                   const at::Tensor& image_id, const at::Tensor& cell, int64_t n_theta,
+                   const at::Tensor& lse, const at::Tensor& delta, at::Tensor& ys1,
+                   at::Tensor& ys2, at::Tensor& img, at::Tensor& col, at::Tensor& lse_s,
+                   at::Tensor& delta_s);
 
 // The raw tiled ops' error where tiled_supported says no.
 inline void check_tiled_supported(const char* op, const at::Tensor& q, int64_t window,
@@ -477,14 +700,14 @@ inline at::Tensor aligned_contiguous(const at::Tensor& t) {
 // The tiled kernels' entry points on validated inputs (the public *_tiled_cuda ops validate,
 // then call these; windowed_attention_fwd/bwd_cuda call them directly).
 std::tuple<at::Tensor, at::Tensor> attention_fwd_tiled(
-    const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, const at::Tensor& image_id,
-    const at::Tensor& order, const at::Tensor& offsets, const WindowGeom& g,
-    bool exclude_same_image, double scale);
+    const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, const at::Tensor& cell,
+    const at::Tensor& image_id, const at::Tensor& order, const at::Tensor& offsets,
+    const WindowGeom& g, bool exclude_same_image, double scale);
 std::tuple<at::Tensor, at::Tensor, at::Tensor> attention_bwd_tiled(
     const at::Tensor& grad_out, const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
-    const at::Tensor& out, const at::Tensor& lse, const at::Tensor& image_id,
-    const at::Tensor& order, const at::Tensor& offsets, const WindowGeom& g,
-    bool exclude_same_image, double scale);
+    const at::Tensor& out, const at::Tensor& lse, const at::Tensor& cell,
+    const at::Tensor& image_id, const at::Tensor& order, const at::Tensor& offsets,
+    const WindowGeom& g, bool exclude_same_image, double scale);
 
 // Head dims the tiled kernels are built for.
 constexpr int64_t kFwdMaxDim = 128;

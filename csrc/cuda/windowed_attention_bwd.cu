@@ -200,8 +200,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> windowed_attention_bwd_cuda(
   check_attention_inputs(q, k, v, cell, image_id, order);
   check_backward_inputs(grad_out, out, lse, q);
   if (tile::use_tiled("CROSSDEPTH_OPS_CUDA_BWD", q, window, g.n_cells, tile::kBwdMaxDim)) {
-    return tile::attention_bwd_tiled(grad_out, q, k, v, out, lse, image_id, order, offsets, g,
-                                     exclude_same_image, scale);
+    return tile::attention_bwd_tiled(grad_out, q, k, v, out, lse, cell, image_id, order,
+                                     offsets, g, exclude_same_image, scale);
   }
   const c10::cuda::CUDAGuard guard(q.device());
   const at::Tensor go = grad_out.contiguous(), oc = out.contiguous(), lc = lse.contiguous();

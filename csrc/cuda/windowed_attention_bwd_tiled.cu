@@ -8,23 +8,24 @@
 // Returns dq, dk, dv (T, H, C) q.dtype; 0 for invalid tokens and tokens without candidates.
 //
 // Two launches of one tile kernel after D = rowsum(dO * O) (attention_delta), each with one
-// block of 4 warps per (cell, group of G heads; G as the tiled forward's,
-// tile::tiled_heads_per_block), each warp on one (16-row tile, head) unit, walking the cell's
+// block of 4 warps per (strip of S cells, group of G heads; S and G as the tiled forward's,
+// tile::tiled_layout), each warp on one (16-row tile, head) unit, walking the strip's
 // window in chunks of 64 tokens staged in shared memory (tokens once for the G heads), like
-// the tiled forward:
-//   dQ pass:     rows = the cell's tokens as queries, chunk = window tokens as keys (K, V):
+// the tiled forward (pairs masked by column and camera; a warp skips chunks without a pair):
+//   dQ pass:     rows = the strip's tokens as queries, chunk = window tokens as keys (K, V):
 //                S = Q K^T, dP = dO V^T, P = exp(scale S - lse_row), dS = P (dP - D_row),
 //                dQ += dS K.
-//   dK/dV pass:  rows = the cell's tokens as KEYS, chunk = window tokens as queries (Q, dO):
+//   dK/dV pass:  rows = the strip's tokens as KEYS, chunk = window tokens as queries (Q, dO):
 //                S' = K Q^T, dP' = V dO^T, P' = exp(scale S' - lse_col), dS' = P' (dP' - D_col),
 //                dK += dS' Q, dV += P' dO.
 // The candidate relation is symmetric (SPEC.md section 3), so the window of a key's cell holds
-// exactly the queries whose candidate it is. Every output row has one writer (the warp holding
+// exactly the queries whose candidate it is, and the column test is the same in both passes
+// (0 <= x - i < len1, x the chunk token's strip column, i the row's strip cell). Every output row has one writer (the warp holding
 // it), no atomics, fixed chunk order: bit-identical run to run. P and dS are rounded to the
 // input dtype before their products, as flash attention does.
 //
-// EXPERIMENTAL: compiled but not yet run on a GPU. windowed_attention_bwd uses it only when
-// CROSSDEPTH_OPS_CUDA_BWD=tiled (see windowed_attention_bwd.cu).
+// windowed_attention_bwd picks it by the forward's rule (tile::use_tiled);
+// CROSSDEPTH_OPS_CUDA_BWD=warp|tiled forces one (see windowed_attention_bwd.cu).
 #include <ATen/ATen.h>
 #include <c10/cuda/CUDAGuard.h>
 
@@ -51,10 +52,13 @@ __global__ void __launch_bounds__(kTileThreads)
     attention_bwd_tiled_kernel(const scalar_t* __restrict__ x1, const scalar_t* __restrict__ x2,
                                const scalar_t* __restrict__ y1, const scalar_t* __restrict__ y2,
                                const float* __restrict__ lse, const float* __restrict__ delta,
+                               const int64_t* __restrict__ cell,
                                const int64_t* __restrict__ image_id,
                                const int64_t* __restrict__ order,
                                const int64_t* __restrict__ offsets, int64_t T, int64_t H,
-                               WindowGeom g, bool exclude_same_image, float scale,
+                               WindowGeom g, int strip, int64_t strips_per_row,
+                               int64_t n_strips, SortedSide sd, bool exclude_same_image,
+                               float scale,
                                scalar_t* __restrict__ g1, scalar_t* __restrict__ g2) {
   static_assert(C % 16 == 0 && C <= kBwdMaxDim, "C must be a multiple of 16, at most 64");
   constexpr int NT = C / 8;
@@ -69,13 +73,14 @@ __global__ void __launch_bounds__(kTileThreads)
   scalar_t* const sY2 = sY1 + G * kHeadTile;
   __shared__ int64_t sTok[kKeyChunk];
   __shared__ int64_t sImg[kKeyChunk];
+  __shared__ int sCol[kKeyChunk];
   __shared__ float sLse[G][kKeyChunk];  // KV: lse of the chunk's queries, in the exp2 domain
   __shared__ float sD[G][kKeyChunk];    // KV: D of the chunk's queries
   __shared__ int64_t sBegin[kMaxRanges];
   __shared__ int64_t sStart[kMaxRanges + 1];
   __shared__ int sRanges;
 
-  const int64_t c = blockIdx.x;
+  const int64_t b = blockIdx.x;
   const int64_t h0 = static_cast<int64_t>(blockIdx.y) * G;  // the block's first head
   const int n_heads = static_cast<int>(H - h0 < G ? H - h0 : G);
   const int tid = threadIdx.x;
@@ -84,16 +89,19 @@ __global__ void __launch_bounds__(kTileThreads)
   const int gid = lane >> 2;
   const int tig = lane & 3;
 
-  if (c == g.n_cells) {  // tokens off the grid: zero gradients
+  if (b == n_strips) {  // tokens off the grid: zero gradients
     for (int hh = 0; hh < n_heads; ++hh) {
       zero_off_grid<scalar_t, C>(offsets, order, g.n_cells, T, H, h0 + hh, g1, g2, nullptr);
     }
     return;
   }
-  const int64_t qb = offsets[c];
-  const int64_t qe = offsets[c + 1];
-  if (qb == qe) return;
-  if (tid == 0) window_ranges(c, g, offsets, sBegin, sStart, &sRanges);
+  const Strip st = strip_of(b, strip, strips_per_row, g);
+  const int64_t qb = offsets[st.c0];
+  const int64_t qe = offsets[st.c0 + st.n];
+  if (qb == qe) return;  // block-uniform: an empty strip
+  const WindowRows w = strip_rows(st, g);
+  const int len1 = cell_window_len(g);
+  if (tid == 0) window_ranges(w, offsets, sBegin, sStart, &sRanges);
   __syncthreads();
   const int64_t n_cols = sStart[sRanges];
 
@@ -106,7 +114,7 @@ __global__ void __launch_bounds__(kTileThreads)
     const int64_t h = h0 + hh;
     const scalar_t* const sY1h = sY1 + hh * kHeadTile;
     const scalar_t* const sY2h = sY2 + hh * kHeadTile;
-    const RowTokens rt = row_tokens(u.w0, qe, active, gid, order, image_id);
+    RowTokens rt = row_tokens(u.w0, qe, active, gid, order, image_id, cell, st.c0);
     float rlse[2] = {0.0f, 0.0f}, rd[2] = {0.0f, 0.0f};
     if (!KV) {
 #pragma unroll
@@ -129,22 +137,37 @@ __global__ void __launch_bounds__(kTileThreads)
 
     for (int64_t k0 = 0; k0 < n_cols; k0 += kKeyChunk) {
       __syncthreads();
+      const bool sorted = sd.img != nullptr;  // block-uniform
       if (tid < kKeyChunk) {
+        // s: the chunk token's index (token space) or sorted position (sorted space), and
+        // lse / D indexed by it
         const int64_t s =
-            stage_chunk_token(tid, k0, n_cols, order, image_id, sBegin, sStart, sTok, sImg);
+            sorted ? stage_chunk_token_sorted(tid, k0, n_cols, sd, sBegin, sStart, w.a,
+                                              g.n_theta, sTok, sImg, sCol)
+                   : stage_chunk_token(tid, k0, n_cols, order, image_id, cell, sBegin, sStart,
+                                       w.a, g.n_theta, sTok, sImg, sCol);
         if (KV) {
+          const float* const lse_c = sorted ? sd.lse : lse;
+          const float* const delta_c = sorted ? sd.delta : delta;
           for (int j = 0; j < n_heads; ++j) {
             // a finite lse wherever a pair is unmasked (symmetry); 0 keeps masked lanes finite
-            const float l = s >= 0 ? lse[s * H + h0 + j] : 0.0f;
+            const float l = s >= 0 ? lse_c[s * H + h0 + j] : 0.0f;
             sLse[j][tid] = l == -std::numeric_limits<float>::infinity() ? 0.0f : l * kLog2e;
-            sD[j][tid] = s >= 0 ? delta[s * H + h0 + j] : 0.0f;
+            sD[j][tid] = s >= 0 ? delta_c[s * H + h0 + j] : 0.0f;
           }
         }
       }
-      __syncthreads();
-      stage_chunk_rows<scalar_t, C, G>(sTok, y1, y2, H, h0, n_heads, sY1, sY2);
+      if (sorted) {  // y1, y2 gathered: the rows need no staged token
+        stage_chunk_rows_sorted<scalar_t, C, G>(k0, n_cols, sBegin, sStart, y1, y2, H, h0,
+                                                n_heads, sY1, sY2);
+      } else {
+        __syncthreads();
+        stage_chunk_rows<scalar_t, C, G>(sTok, y1, y2, H, h0, n_heads, sY1, sY2);
+      }
       __syncthreads();
       if (!active) continue;
+      const uint32_t okbits = chunk_mask(rt, sCol, sImg, len1, exclude_same_image, tig);
+      if (!__any_sync(0xffffffffu, okbits != 0u)) continue;  // no pair in these 16 rows
 
       float sc[NS][4], dp[NS][4];
       mma_rows_t<scalar_t, C>(a1, sY1h, gid, tig, sc);
@@ -156,8 +179,7 @@ __global__ void __launch_bounds__(kTileThreads)
         for (int e = 0; e < 4; ++e) {
           const int r = e >> 1;
           const int key = nt * 8 + 2 * tig + (e & 1);
-          const bool ok =
-              rt.ok[r] && sTok[key] >= 0 && !(exclude_same_image && sImg[key] == rt.img[r]);
+          const bool ok = (okbits >> (nt * 4 + e)) & 1u;
           const float l2 = KV ? sLse[hh][key] : rlse[r];
           const float d = KV ? sD[hh][key] : rd[r];
           const float p = ok ? exp2f(sc[nt][e] * scale_log2 - l2) : 0.0f;
@@ -170,6 +192,7 @@ __global__ void __launch_bounds__(kTileThreads)
       if (KV) mma_p_rows<scalar_t, C>(sc, sY2h, gid, tig, acc2);
     }
     if (!active) continue;
+    reload_row_tokens(rt, u.w0, gid, order);
     const float scaled[2] = {scale, scale}, ones[2] = {1.0f, 1.0f};
     store_rows<scalar_t, C>(g1, rt, H, h, tig, acc1, scaled);
     if (KV) store_rows<scalar_t, C>(g2, rt, H, h, tig, acc2, ones);
@@ -179,11 +202,13 @@ __global__ void __launch_bounds__(kTileThreads)
 template <typename scalar_t, int C, bool KV, int G>
 void launch_pass(const at::Tensor& x1, const at::Tensor& x2, const at::Tensor& y1,
                  const at::Tensor& y2, const at::Tensor& lse, const at::Tensor& delta,
-                 const at::Tensor& image_id, const at::Tensor& order, const at::Tensor& offsets,
-                 const WindowGeom& g, bool exclude_same_image, double scale, at::Tensor& g1,
+                 const at::Tensor& cell, const at::Tensor& image_id, const at::Tensor& order,
+                 const at::Tensor& offsets, const WindowGeom& g, const TiledLayout& layout,
+                 const SortedSide& sd, bool exclude_same_image, double scale, at::Tensor& g1,
                  at::Tensor* g2) {
   const int64_t T = x1.size(0), H = x1.size(1);
-  const dim3 grid(static_cast<unsigned>(g.n_cells + 1), static_cast<unsigned>((H + G - 1) / G));
+  const dim3 grid(static_cast<unsigned>(layout.n_strips + 1),
+                  static_cast<unsigned>((H + G - 1) / G));
   const auto kernel = attention_bwd_tiled_kernel<scalar_t, C, KV, G>;
   const size_t smem = tiled_smem_bytes<C>(G);
   static std::atomic<uint64_t> smem_opted{0};
@@ -191,8 +216,9 @@ void launch_pass(const at::Tensor& x1, const at::Tensor& x2, const at::Tensor& y
   kernel<<<grid, kTileThreads, smem, at::cuda::getCurrentCUDAStream()>>>(
           x1.data_ptr<scalar_t>(), x2.data_ptr<scalar_t>(), y1.data_ptr<scalar_t>(),
           y2.data_ptr<scalar_t>(), lse.data_ptr<float>(), delta.data_ptr<float>(),
-          image_id.data_ptr<int64_t>(), order.data_ptr<int64_t>(), offsets.data_ptr<int64_t>(),
-          T, H, g, exclude_same_image, static_cast<float>(scale), g1.data_ptr<scalar_t>(),
+          cell.data_ptr<int64_t>(), image_id.data_ptr<int64_t>(), order.data_ptr<int64_t>(),
+          offsets.data_ptr<int64_t>(), T, H, g, layout.strip, layout.strips_per_row,
+          layout.n_strips, sd, exclude_same_image, static_cast<float>(scale), g1.data_ptr<scalar_t>(),
           g2 != nullptr ? g2->data_ptr<scalar_t>() : nullptr);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
@@ -203,30 +229,58 @@ namespace tile {
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> attention_bwd_tiled(
     const at::Tensor& grad_out, const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
-    const at::Tensor& out, const at::Tensor& lse, const at::Tensor& image_id,
-    const at::Tensor& order, const at::Tensor& offsets, const WindowGeom& g,
-    bool exclude_same_image, double scale) {
+    const at::Tensor& out, const at::Tensor& lse, const at::Tensor& cell,
+    const at::Tensor& image_id, const at::Tensor& order, const at::Tensor& offsets,
+    const WindowGeom& g, bool exclude_same_image, double scale) {
   const c10::cuda::CUDAGuard guard(q.device());
   const at::Tensor go = aligned_contiguous(grad_out), qc = aligned_contiguous(q),
                    kc = aligned_contiguous(k), vc = aligned_contiguous(v);
   const at::Tensor oc = out.contiguous(), lc = lse.contiguous();
-  const at::Tensor img = image_id.contiguous(), ord = order.contiguous(),
-                   offs = offsets.contiguous();
+  const at::Tensor cells = cell.contiguous(), img = image_id.contiguous(),
+                   ord = order.contiguous(), offs = offsets.contiguous();
   const auto opts = q.options().memory_format(at::MemoryFormat::Contiguous);
   at::Tensor dq = at::empty(q.sizes(), opts);
   at::Tensor dk = at::empty(q.sizes(), opts);
   at::Tensor dv = at::empty(q.sizes(), opts);
   if (q.numel() == 0) return {dq, dk, dv};
   const at::Tensor delta = attention_delta(go, oc);
+  // Sorted space: the chunk side of each pass gathered into bucket order, K and V for the dQ
+  // pass, then Q and dO (into the same buffers; the stream orders the reuse) with lse and D
+  // for the dK/dV pass.
+  const bool sorted = tiled_sorted();
+  at::Tensor ys1, ys2, img_s, col_s, lse_s, delta_s, none;
+  SortedSide sd_q{nullptr, nullptr, nullptr, nullptr}, sd_kv = sd_q;
+  if (sorted) {
+    const int64_t T = q.size(0);
+    ys1 = at::empty_like(kc);
+    ys2 = at::empty_like(vc);
+    img_s = at::empty({T}, img.options());
+    col_s = at::empty({T}, img.options().dtype(at::kInt));
+    lse_s = at::empty_like(lc);
+    delta_s = at::empty_like(delta);
+    sd_q = SortedSide{img_s.data_ptr<int64_t>(), col_s.data_ptr<int>(), nullptr, nullptr};
+    sd_kv = SortedSide{sd_q.img, sd_q.col, lse_s.data_ptr<float>(), delta_s.data_ptr<float>()};
+  }
   dispatch_half_types(q.scalar_type(), [&](auto tag) {
     using scalar_t = typename decltype(tag)::type;
     dispatch_tile_dim<kBwdMaxDim>(q.size(2), [&](auto cc) {
       constexpr int C = decltype(cc)::value;
-      dispatch_tile_heads(q.size(0), q.size(1), C, g.n_cells, [&](auto heads) {
+      const TiledLayout layout = tiled_layout(q.size(0), q.size(1), C, g);
+      dispatch_tile_heads(layout, [&](auto heads) {
         constexpr int G = decltype(heads)::value;
-        launch_pass<scalar_t, C, false, G>(qc, go, kc, vc, lc, delta, img, ord, offs, g,
+        if (sorted) {
+          sorted_gather(kc, vc, ord, img, cells, g.n_theta, none, none, ys1, ys2, img_s, col_s,
+                        none, none);
+        }
+        launch_pass<scalar_t, C, false, G>(qc, go, sorted ? ys1 : kc, sorted ? ys2 : vc, lc,
+                                           delta, cells, img, ord, offs, g, layout, sd_q,
                                            exclude_same_image, scale, dq, nullptr);
-        launch_pass<scalar_t, C, true, G>(kc, vc, qc, go, lc, delta, img, ord, offs, g,
+        if (sorted) {
+          sorted_gather(qc, go, ord, img, cells, g.n_theta, lc, delta, ys1, ys2, none, none,
+                        lse_s, delta_s);
+        }
+        launch_pass<scalar_t, C, true, G>(kc, vc, sorted ? ys1 : qc, sorted ? ys2 : go, lc,
+                                          delta, cells, img, ord, offs, g, layout, sd_kv,
                                           exclude_same_image, scale, dk, &dv);
       });
     });
@@ -248,8 +302,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> windowed_attention_bwd_tiled_cuda
   check_backward_inputs(grad_out, out, lse, q);
   tile::check_tiled_supported("windowed_attention_bwd_tiled", q, window, g.n_cells,
                               tile::kBwdMaxDim);
-  return tile::attention_bwd_tiled(grad_out, q, k, v, out, lse, image_id, order, offsets, g,
-                                   exclude_same_image, scale);
+  return tile::attention_bwd_tiled(grad_out, q, k, v, out, lse, cell, image_id, order,
+                                   offsets, g, exclude_same_image, scale);
 }
 
 }  // namespace crossdepth_ops

@@ -145,8 +145,8 @@ std::tuple<at::Tensor, at::Tensor> windowed_attention_fwd_cuda(
   const WindowGeom g = make_geom(n_theta, n_h, window, offsets, q.device());
   check_attention_inputs(q, k, v, cell, image_id, order);
   if (tile::use_tiled("CROSSDEPTH_OPS_CUDA_FWD", q, window, g.n_cells, tile::kFwdMaxDim)) {
-    return tile::attention_fwd_tiled(q, k, v, image_id, order, offsets, g, exclude_same_image,
-                                     scale);
+    return tile::attention_fwd_tiled(q, k, v, cell, image_id, order, offsets, g,
+                                     exclude_same_image, scale);
   }
   const c10::cuda::CUDAGuard guard(q.device());
   const at::Tensor qc = q.contiguous(), kc = k.contiguous(), vc = v.contiguous();
