@@ -849,6 +849,27 @@ def test_auto_backward_is_tiled_for_large_windows_only(monkeypatch):
             assert torch.equal(a, f), expected
 
 
+def test_auto_forward_is_tiled_from_32_expected_keys(monkeypatch):
+    """The auto forward takes the tiled kernel from 32 expected keys per window on (a grid of
+    50, as the 4x rig: bit-equal to the forced tiled kernel) and the warp kernel below (the
+    paper rig, about 3)."""
+    _tiled_or_skip()
+    medium = _dense_grid(400, 40, 5, 5, n_images=4, seed=41)  # 400 * 25 / 200 cells = 50
+    points, image_id, _ = _rig_tokens("paper", 1)
+    small = cdo.build_grid(points.cuda(), image_id.cuda(), backend="cuda")
+    monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_BWD", "warp")
+    for grid, expected, other in ((medium, "tiled", "warp"), (small, "warp", "tiled")):
+        q, k, v = _qkv(grid.n_tokens, 2, 32, torch.bfloat16, 43)
+        monkeypatch.delenv("CROSSDEPTH_OPS_CUDA_FWD", raising=False)
+        auto = cdo.windowed_attention(q, k, v, grid, backend="cuda")
+        monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_FWD", expected)
+        forced = cdo.windowed_attention(q, k, v, grid, backend="cuda")
+        monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_FWD", other)
+        not_picked = cdo.windowed_attention(q, k, v, grid, backend="cuda")
+        assert torch.equal(auto, forced), expected
+        assert not torch.equal(auto, not_picked), f"{other} gives the same bits: no evidence"
+
+
 # ---------------------------------------------------------------------------------------
 # strips of cells in the tiled kernels (tile::tiled_layout, CROSSDEPTH_OPS_CUDA_TILED_STRIP)
 # ---------------------------------------------------------------------------------------

@@ -536,14 +536,18 @@ inline bool tiled_supported(const at::Tensor& q, int64_t window, int64_t n_cells
 
 // The tiled kernels pay off once a window holds many keys: a 16-query tile and 64-key chunks
 // are mostly padding for small windows. Expected keys per window = T * window^2 / n_cells
-// (all cells, empty ones included). Measured on an H200 (bf16, H = 8, C = 48,
-// benchmarks/results/timing_cuda_nvidia-h200_2026-12-15.json): at 50 expected keys (4x) the
-// tiled forward took 4.34 ms against 4.04 ms, the tiled backward 14.9 against 6.7 ms; at 567
-// (1M) 43 against 468 ms and 158 against 783 ms.
-constexpr int64_t kTiledMinWindowKeys = 128;
+// (all cells, empty ones included). Measured on an H100 with strips of cells (bf16, H = 8,
+// C = 48, benchmarks/results/timing_cuda_nvidia-h100_2026-12-15_strips.json): at 12.5 expected
+// keys (2x) the tiled forward took 0.229 ms against the warp kernel's 0.191 ms, at 50 (4x)
+// 1.10 against 1.73 ms, at 567 (1M) 36.5 against 196 ms; the tiled backward 2.77 against
+// 2.58 ms at 4x and 120 against 295 ms at 1M. So the forward switches at 32 keys, the
+// backward at 128.
+constexpr int64_t kTiledFwdMinWindowKeys = 32;
+constexpr int64_t kTiledBwdMinWindowKeys = 128;
 
-inline bool large_windows(const at::Tensor& q, int64_t window, int64_t n_cells) {
-  return q.size(0) * window * window >= kTiledMinWindowKeys * n_cells;
+inline bool large_windows(const at::Tensor& q, int64_t window, int64_t n_cells,
+                          int64_t min_window_keys) {
+  return q.size(0) * window * window >= min_window_keys * n_cells;
 }
 
 // Whether the environment variable `name` is set to `value` (read on every call: the kernel
@@ -555,11 +559,11 @@ inline bool env_is(const char* name, const char* value) {
 
 // The kernel choice of the auto entries: `env` (CROSSDEPTH_OPS_CUDA_FWD or _BWD) = "warp" or
 // "tiled" forces one ("tiled" where it is not supported keeps the warp kernel); unset or
-// "auto" takes the tiled kernel for large windows.
+// "auto" takes the tiled kernel once a window expects min_window_keys keys or more.
 inline bool use_tiled(const char* env, const at::Tensor& q, int64_t window, int64_t n_cells,
-                      int64_t max_dim) {
+                      int64_t max_dim, int64_t min_window_keys) {
   if (env_is(env, "warp") || !tiled_supported(q, window, n_cells, max_dim)) return false;
-  return env_is(env, "tiled") || large_windows(q, window, n_cells);
+  return env_is(env, "tiled") || large_windows(q, window, n_cells, min_window_keys);
 }
 
 // Dynamic shared memory of a tiled kernel with `heads` heads per block: two staged chunks

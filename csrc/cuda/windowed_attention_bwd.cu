@@ -199,7 +199,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> windowed_attention_bwd_cuda(
   const WindowGeom g = make_geom(n_theta, n_h, window, offsets, q.device());
   check_attention_inputs(q, k, v, cell, image_id, order);
   check_backward_inputs(grad_out, out, lse, q);
-  if (tile::use_tiled("CROSSDEPTH_OPS_CUDA_BWD", q, window, g.n_cells, tile::kBwdMaxDim)) {
+  if (tile::use_tiled("CROSSDEPTH_OPS_CUDA_BWD", q, window, g.n_cells, tile::kBwdMaxDim,
+                      tile::kTiledBwdMinWindowKeys)) {
     return tile::attention_bwd_tiled(grad_out, q, k, v, out, lse, cell, image_id, order,
                                      offsets, g, exclude_same_image, scale);
   }

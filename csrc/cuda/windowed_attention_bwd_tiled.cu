@@ -24,7 +24,7 @@
 // it), no atomics, fixed chunk order: bit-identical run to run. P and dS are rounded to the
 // input dtype before their products, as flash attention does.
 //
-// windowed_attention_bwd picks it by the forward's rule (tile::use_tiled);
+// windowed_attention_bwd picks it from tile::kTiledBwdMinWindowKeys (tile::use_tiled);
 // CROSSDEPTH_OPS_CUDA_BWD=warp|tiled forces one (see windowed_attention_bwd.cu).
 #include <ATen/ATen.h>
 #include <c10/cuda/CUDAGuard.h>

@@ -144,7 +144,8 @@ std::tuple<at::Tensor, at::Tensor> windowed_attention_fwd_cuda(
   using namespace cuda;
   const WindowGeom g = make_geom(n_theta, n_h, window, offsets, q.device());
   check_attention_inputs(q, k, v, cell, image_id, order);
-  if (tile::use_tiled("CROSSDEPTH_OPS_CUDA_FWD", q, window, g.n_cells, tile::kFwdMaxDim)) {
+  if (tile::use_tiled("CROSSDEPTH_OPS_CUDA_FWD", q, window, g.n_cells, tile::kFwdMaxDim,
+                      tile::kTiledFwdMinWindowKeys)) {
     return tile::attention_fwd_tiled(q, k, v, cell, image_id, order, offsets, g,
                                      exclude_same_image, scale);
   }
