@@ -1,53 +1,75 @@
 #!/usr/bin/env bash
 # The next device call, sized to the device time left (run inside the device tool's command):
-#   bash scripts/device_next.sh full     # ~10 min: every strip/sorted variant, all tests, public
-#   bash scripts/device_next.sh medium   # ~7 min: main variants, all tests, public
-#   bash scripts/device_next.sh short    # ~4.5 min: 4x and 1M timings, the tiled/random tests
-#   bash scripts/device_next.sh tiny     # ~3 min: 4x and 1M timings, the forced-tiled tests
-# Each applies scripts/patches/strips-sorted.patch (while it exists), builds (sm_90), times the
-# kernels first (the numbers the patch is for), then runs the CUDA tests with the sanitizers
-# beside them, then (full, medium) scripts/profile_public.py. Files come back through
-# scripts/device_call.sh ($OUT/all.tar.gz, summaries).
+#   bash scripts/device_next.sh full     # ~10 min: every CUDA test (pending first), timing
+#   bash scripts/device_next.sh medium   # ~7 min: every CUDA test (pending first), 4x/1M timing
+#   bash scripts/device_next.sh short    # ~4.5 min: the CUDA tests, pending first, for 140 s
+#   bash scripts/device_next.sh tiny     # ~3 min: the CUDA tests, pending first, for 90 s
+#   bash scripts/device_next.sh report   # ~10 min: the benchmark report on paper and 4x
+# Each builds (sm_90); the test sizes run the CUDA tests with the sanitizers beside them, the
+# ones listed in scripts/gpu_tests_pending.txt (never run on a GPU) first, then the rest in
+# file order. Files come back through scripts/device_call.sh ($OUT/all.tar.gz, summaries).
+# Pick the size from `status`'s budget_left_s: full (timeout_s 600) from 800 s, medium
+# (timeout_s 450) from 620 s, short (timeout_s 300) from 460 s, tiny (timeout_s 230) from
+# 330 s (a start was refused at 305 s left).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 size=${1:-short}
-patch_file=scripts/patches/strips-sorted.patch
-all_tests="tests/test_cuda_backend.py tests/test_cuda_random.py"
+pending=scripts/gpu_tests_pending.txt
+all_tests="tests/test_cuda_random.py tests/test_cuda_backend.py"
+slow="tests/test_cuda_backend.py::test_attention_matches_reference_fp[4x-1f-dtype0]"
+after=
 case $size in
     full)
         limit=560
-        export CUDA_TIMING_VARIANTS=tiled_s1,tiled_s2,tiled_s4,tiled_h1,tiled_sorted,tiled_sorted_h1
-        export T_BUILD=150 T_TIMING=200 T_TEST=200 T_SANITIZE=60 T_PUBLIC=50
-        export TESTS="$all_tests --deselect tests/test_cuda_backend.py::test_attention_matches_reference_fp[4x-1f-dtype0]"
-        after=public
+        export T_BUILD=150 T_TEST=300 T_SANITIZE=60 T_TIMING=100
+        export CUDA_TIMING_VARIANTS=tiled_h1
+        after=timing
         ;;
     medium)
         limit=400
-        export CUDA_TIMING_VARIANTS=tiled_s1,tiled_s2,tiled_sorted
-        export T_BUILD=120 T_TIMING=120 T_TEST=150 T_SANITIZE=50 T_PUBLIC=40
-        export TESTS="$all_tests --deselect tests/test_cuda_backend.py::test_attention_matches_reference_fp[4x-1f-dtype0]"
-        after=public
+        export T_BUILD=120 T_TEST=220 T_SANITIZE=50 T_TIMING=60
+        export CUDA_TIMING_CONFIGS=4x,1M CUDA_TIMING_VARIANTS=tiled_h1
+        after=timing
         ;;
     short)
         limit=260
-        export CUDA_TIMING_CONFIGS=4x,1M CUDA_TIMING_VARIANTS=tiled_s1,tiled_sorted
-        export T_BUILD=110 T_TIMING=90 T_TEST=110 T_SANITIZE=50
-        # TESTS is split on spaces, so -k takes (a)or(b) without them.
-        export TESTS="$all_tests -k (tiled)or(random)or(matches_reference)"
-        after=
+        export T_BUILD=110 T_TEST=140 T_SANITIZE=50
         ;;
     tiny)
         limit=190
-        export CUDA_TIMING_CONFIGS=4x,1M CUDA_TIMING_VARIANTS=tiled_s1
-        export T_BUILD=90 T_TIMING=60 T_TEST=60 T_SANITIZE=40
-        export TESTS="$all_tests -k tiled"
-        after=
+        export T_BUILD=90 T_TEST=90 T_SANITIZE=40
+        ;;
+    report)
+        limit=560
+        export T_BUILD=120 T_BENCH=420 BENCH_ARGS="--configs paper,4x"
+        exec bash scripts/device_call.sh "$limit" bash scripts/device_run.sh build bench
         ;;
     *)
-        echo "usage: device_next.sh full|medium|short|tiny"; exit 2 ;;
+        echo "usage: device_next.sh full|medium|short|tiny|report"; exit 2 ;;
 esac
-# Patches (while the file exists), build and timing, then the tests with the sanitizers beside
-# them, then $after: scripts/device_patched.sh, under device_call.sh (scratch $OUT, time limit).
-PATCHES=$([ -f "$patch_file" ] && echo "$patch_file")
-export PATCHES FIRST_STAGES="build timing" AFTER_STAGES="$after"
+
+# Every test id of $all_tests (collected without the extension: the ids do not depend on it),
+# the pending ones first, the slow 4x float32 case left out; the plain paths when collecting
+# fails.
+ordered_tests() {
+    local ids
+    ids=$(${PY:-python3} -m pytest --co -q -p no:cacheprovider $all_tests 2> /dev/null |
+        grep '::' | grep -vxF "$slow")
+    if [ -z "$ids" ]; then
+        echo "$all_tests --deselect $slow"
+        return
+    fi
+    if [ -f "$pending" ]; then
+        local want
+        want=$(grep -v '^#' "$pending")
+        { grep -xF -f <(echo "$want") <<< "$ids"; grep -vxF -f <(echo "$want") <<< "$ids"; } |
+            tr '\n' ' '
+    else
+        tr '\n' ' ' <<< "$ids"
+    fi
+}
+TESTS=$(ordered_tests)
+# Build, the tests with the sanitizers beside them, then $after: scripts/device_patched.sh
+# (no patches), under device_call.sh (scratch $OUT, time limit).
+export TESTS PATCHES="" FIRST_STAGES="build" AFTER_STAGES="$after"
 exec bash scripts/device_call.sh "$limit" bash scripts/device_patched.sh
