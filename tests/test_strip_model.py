@@ -1,6 +1,6 @@
-"""A model of the tiled kernels' strips of cells (scripts/patches/strips-sorted.patch,
-csrc/cuda/tile.cuh: tiled_strip_cells, strip_of, strip_rows, in_strip_window), checked on the
-CPU against the reference candidate lists.
+"""A model of the tiled kernels' strips of cells (csrc/cuda/tile.cuh: tiled_strip_cells,
+strip_of, strip_rows, in_strip_window), checked on the CPU against the reference candidate
+lists.
 
 A block takes S consecutive cells of one grid row; the queries of the strip see one window,
 the union of their cells' windows (columns a = u0 - r .. u0 + S - 1 + r), and each pair is
