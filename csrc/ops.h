@@ -50,7 +50,8 @@ std::vector<int64_t> tiled_layout_cuda(int64_t T, int64_t H, int64_t C, int64_t 
                                        int64_t n_h, int64_t window, int64_t n_frames);
 
 // The tensor-core backward (csrc/cuda/windowed_attention_bwd_tiled.cu): windowed_attention_bwd_cuda
-// calls it by the forward's rule (see there), and it is registered on its own.
+// calls it from tile::kTiledBwdMinWindowKeys expected keys per window (tile::use_tiled), and it
+// is registered on its own.
 std::tuple<at::Tensor, at::Tensor, at::Tensor> windowed_attention_bwd_tiled_cuda(
     const at::Tensor& grad_out, const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
     const at::Tensor& out, const at::Tensor& lse, const at::Tensor& cell,

@@ -904,6 +904,21 @@ def test_tiled_strips_match_reference(monkeypatch, n, n_theta, n_h, window, n_fr
                              lambda q, k, v, go, m=mask: _dense_lowp_grads(q, k, v, m, go))
 
 
+_TILED_OUTPUTS = ("out", "lse", "dq", "dk", "dv")
+
+
+def _tiled_fwd_bwd(fwd, bwd, q, k, v, go, grid, scale) -> tuple[Tensor, ...]:
+    """(out, lse, dq, dk, dv) from the raw tiled forward and backward ops."""
+    out, lse = fwd(q, k, v, *grid_args(grid), scale)
+    return (out, lse, *bwd(go, q, k, v, out, lse, *grid_args(grid), scale))
+
+
+def _assert_tiled_bit_equal(got, want, what: str) -> None:
+    """Each of (out, lse, dq, dk, dv) bit for bit; the message names the output and `what`."""
+    for name, a, b in zip(_TILED_OUTPUTS, got, want, strict=True):
+        assert torch.equal(a, b), f"{name}: {what}"
+
+
 def test_tiled_strips_heads_per_block_bit_identical(monkeypatch):
     """With strips (S = 4), every heads-per-block layout gives bit-identical results."""
     fwd, bwd = _tiled_or_skip(), _tiled_bwd_or_skip()
@@ -915,12 +930,9 @@ def test_tiled_strips_heads_per_block_bit_identical(monkeypatch):
     results = {}
     for g_ in ("1", "2", "4"):
         monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_HEADS", g_)
-        out, lse = fwd(q, k, v, *grid_args(grid), scale)
-        results[g_] = (out, lse, *bwd(go, q, k, v, out, lse, *grid_args(grid), scale))
+        results[g_] = _tiled_fwd_bwd(fwd, bwd, q, k, v, go, grid, scale)
     for g_ in ("2", "4"):
-        for name, a, b in zip(("out", "lse", "dq", "dk", "dv"), results[g_], results["1"],
-                              strict=True):
-            assert torch.equal(a, b), f"{name}: {g_} heads per block differ from 1"
+        _assert_tiled_bit_equal(results[g_], results["1"], f"{g_} heads per block differ from 1")
 
 
 def _layout_op():
@@ -968,16 +980,10 @@ def test_tiled_kernels_take_the_layout(monkeypatch, n):
     scale = 32**-0.5
     monkeypatch.delenv("CROSSDEPTH_OPS_CUDA_TILED_STRIP", raising=False)
     strip = layout(n, 2, 32, 100, 1, 5, 1)[0]
-
-    def run():
-        out, lse = fwd(q, k, v, *grid_args(grid), scale)
-        return (out, lse, *bwd(go, q, k, v, out, lse, *grid_args(grid), scale))
-
-    auto = run()
+    auto = _tiled_fwd_bwd(fwd, bwd, q, k, v, go, grid, scale)
     monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_STRIP", str(strip))
-    forced = run()
-    for name, a, b in zip(("out", "lse", "dq", "dk", "dv"), auto, forced, strict=True):
-        assert torch.equal(a, b), f"{name}: auto differs from S = {strip}"
+    forced = _tiled_fwd_bwd(fwd, bwd, q, k, v, go, grid, scale)
+    _assert_tiled_bit_equal(auto, forced, f"auto differs from S = {strip}")
 
 
 @pytest.mark.parametrize("dtype", LOW)
@@ -991,9 +997,5 @@ def test_tiled_sorted_space_matches_token_space_on_rigs(monkeypatch, rig_grid, d
     results = {}
     for sorted_space in ("0", "1"):
         monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_SORTED", sorted_space)
-        out, lse = fwd(q, k, v, *grid_args(rig_grid), scale)
-        results[sorted_space] = (out, lse, *bwd(go, q, k, v, out, lse, *grid_args(rig_grid),
-                                                scale))
-    for name, a, b in zip(("out", "lse", "dq", "dk", "dv"), results["1"], results["0"],
-                          strict=True):
-        assert torch.equal(a, b), f"{name}: sorted space differs from token space"
+        results[sorted_space] = _tiled_fwd_bwd(fwd, bwd, q, k, v, go, rig_grid, scale)
+    _assert_tiled_bit_equal(results["1"], results["0"], "sorted space differs from token space")
