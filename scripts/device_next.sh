@@ -5,8 +5,10 @@
 #   bash scripts/device_next.sh short    # ~4.5 min: the CUDA tests, pending first, for 140 s
 #   bash scripts/device_next.sh tiny     # ~3 min: the CUDA tests, pending first, for 90 s
 #   bash scripts/device_next.sh report   # ~10 min: the benchmark report on paper and 4x
+#   bash scripts/device_next.sh goals    # ~5 min: the report's goal rows only (ours, dense SDPA,
+#                                        #   exact Flex) on paper and 4x
 # Each builds (sm_90); the test sizes run the CUDA tests with the sanitizers beside them, the
-# ones listed in scripts/gpu_tests_pending.txt (never run on a GPU) first, then the rest in
+# ones listed in scripts/gpu_tests_pending.txt (when it exists: never run on a GPU) first, then the rest in
 # file order. Files come back through scripts/device_call.sh ($OUT/all.tar.gz, summaries).
 # Pick the size from `status`'s budget_left_s: full (timeout_s 600) from 800 s, medium
 # (timeout_s 450) from 620 s, short (timeout_s 300) from 460 s, tiny (timeout_s 230) from
@@ -44,8 +46,14 @@ case $size in
         export T_BUILD=120 T_BENCH=420 BENCH_ARGS="--configs paper,4x"
         exec bash scripts/device_call.sh "$limit" bash scripts/device_run.sh build bench
         ;;
+    goals)
+        limit=300
+        export T_BUILD=110 T_BENCH=170
+        export BENCH_ARGS="--configs paper,4x --methods ours[cuda],sdpa_dense,sdpa_dense_auto,flex_exact --budget-s 150"
+        exec bash scripts/device_call.sh "$limit" bash scripts/device_run.sh build bench
+        ;;
     *)
-        echo "usage: device_next.sh full|medium|short|tiny|report"; exit 2 ;;
+        echo "usage: device_next.sh full|medium|short|tiny|report|goals"; exit 2 ;;
 esac
 
 # Every test id of $all_tests (collected without the extension: the ids do not depend on it),
