@@ -5,14 +5,14 @@
 #   bash scripts/device_next.sh short    # ~4.5 min: the CUDA tests, pending first, for 140 s
 #   bash scripts/device_next.sh tiny     # ~3 min: the CUDA tests, pending first, for 90 s
 #   bash scripts/device_next.sh report   # ~10 min: the benchmark report on paper and 4x
-#   bash scripts/device_next.sh goals    # ~5 min: the report's goal rows only (ours, dense SDPA,
+#   bash scripts/device_next.sh goals    # ~4 min: the report's goal rows only (ours, dense SDPA,
 #                                        #   exact Flex) on paper and 4x
 # Each builds (sm_90); the test sizes run the CUDA tests with the sanitizers beside them, the
 # ones listed in scripts/gpu_tests_pending.txt (when it exists: never run on a GPU) first, then the rest in
 # file order. Files come back through scripts/device_call.sh ($OUT/all.tar.gz, summaries).
 # Pick the size from `status`'s budget_left_s: full (timeout_s 600) from 800 s, medium
 # (timeout_s 450) from 620 s, short (timeout_s 300) from 460 s, tiny (timeout_s 230) from
-# 330 s (a start was refused at 305 s left).
+# 330 s (a start was refused at 305 s left), goals (timeout_s 260) from 340 s.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 size=${1:-short}
@@ -47,9 +47,9 @@ case $size in
         exec bash scripts/device_call.sh "$limit" bash scripts/device_run.sh build bench
         ;;
     goals)
-        limit=300
-        export T_BUILD=110 T_BENCH=170
-        export BENCH_ARGS="--configs paper,4x --methods ours[cuda],sdpa_dense,sdpa_dense_auto,flex_exact --budget-s 150"
+        limit=240
+        export T_BUILD=105 T_BENCH=125
+        export BENCH_ARGS="--configs paper,4x --methods ours[cuda],sdpa_dense,sdpa_dense_auto,flex_exact --budget-s 100"
         exec bash scripts/device_call.sh "$limit" bash scripts/device_run.sh build bench
         ;;
     *)
