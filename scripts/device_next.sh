@@ -18,7 +18,6 @@ cd "$(dirname "$0")/.."
 size=${1:-short}
 pending=scripts/gpu_tests_pending.txt
 all_tests="tests/test_cuda_random.py tests/test_cuda_backend.py"
-slow="tests/test_cuda_backend.py::test_attention_matches_reference_fp[4x-1f-dtype0]"
 after=
 case $size in
     full)
@@ -57,14 +56,13 @@ case $size in
 esac
 
 # Every test id of $all_tests (collected without the extension: the ids do not depend on it),
-# the pending ones first, the slow 4x float32 case left out; the plain paths when collecting
-# fails.
+# the pending ones first; the plain paths when collecting fails.
 ordered_tests() {
     local ids
     ids=$(${PY:-python3} -m pytest --co -q -p no:cacheprovider $all_tests 2> /dev/null |
-        grep '::' | grep -vxF "$slow")
+        grep '::')
     if [ -z "$ids" ]; then
-        echo "$all_tests --deselect $slow"
+        echo "$all_tests"
         return
     fi
     if [ -f "$pending" ]; then

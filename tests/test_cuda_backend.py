@@ -1,6 +1,7 @@
 """The C++/CUDA backend against the pure-torch reference (the oracle), on the GPU.
 
-Every op is compared with ``backend="torch"`` run on the CPU: cells, order, offsets and the
+Every op is compared with ``backend="torch"`` run on the CPU (the attention reference of the
+4x rig runs in float64 on the GPU instead): cells, order, offsets and the
 neighbour lists exactly (a token may change column only where its continuous angle lies
 within 1e-5 relative of a bin edge: atan2 differs by an ulp between libraries), attention
 within SPEC.md's tolerances. Then the properties the reference cannot show: gradcheck on the
@@ -88,26 +89,55 @@ def _fwd_bwd(q, k, v, grid, go, backend):
     return out.detach(), lse, dq, dk, dv
 
 
-def _eager_lowp(q, k, v, grid, go):
+# Elements (rows x slots x H x C) of one padded gather of _eager_lowp: 2^29 keeps the paper,
+# 2x and 4-frame rigs in one piece (as before) and cuts the 4x rig (201 slots) into 14.
+EAGER_GATHER_ELEMENTS = 1 << 29
+
+
+def _eager_lowp(q, k, v, grid, go, gather_elements=EAGER_GATHER_ELEMENTS):
     """PyTorch's own eager attention in q's dtype over padded candidate lists.
 
     Returns (out, dq, dk, dv), the low-precision baseline SPEC.md measures kernels against.
+    Queries go in chunks whose padded (rows, M, H, C) gather holds at most
+    ``gather_elements`` values. Where that takes more than one chunk, the chunks' dk and dv
+    are summed in float32 (float64 for float64) and rounded once at the end, where a single
+    eager call accumulates them in q's dtype: a baseline no looser than the unchunked one.
     """
     nbr_off, nbr_idx = cdo.window_neighbors(grid, backend="cuda")
     count = nbr_off[1:] - nbr_off[:-1]
-    m = max(int(count.max()), 1)
-    slot = torch.arange(m, device=DEV)
-    mask = slot[None, :] < count[:, None]
-    idx = torch.where(mask, nbr_off[:-1, None] + slot[None, :], 0)
-    idx = nbr_idx[idx.clamp(max=max(nbr_idx.numel() - 1, 0))] if nbr_idx.numel() else idx
+    n, h, c = q.shape
+    m = max(int(count.max()), 1) if n else 1
+    rows = max(1, gather_elements // (m * h * c))
+    scale = c**-0.5
+
+    def chunk(qc, kk, vv, lo, hi):
+        cnt = count[lo:hi]
+        slot = torch.arange(m, device=DEV)
+        mask = slot[None, :] < cnt[:, None]
+        idx = torch.where(mask, nbr_off[lo:hi, None] + slot[None, :], 0)
+        idx = nbr_idx[idx.clamp(max=max(nbr_idx.numel() - 1, 0))] if nbr_idx.numel() else idx
+        s = torch.einsum("thc,tmhc->thm", qc, kk[idx]) * scale
+        s = s.masked_fill(~mask[:, None, :], -math.inf)
+        p = torch.softmax(s, dim=-1).nan_to_num(0.0)
+        return torch.einsum("thm,tmhc->thc", p, vv[idx])
+
     q, k, v = (x.detach().requires_grad_(True) for x in (q, k, v))
-    scale = q.shape[-1] ** -0.5
-    s = torch.einsum("thc,tmhc->thm", q, k[idx]) * scale
-    s = s.masked_fill(~mask[:, None, :], -math.inf)
-    p = torch.softmax(s, dim=-1).nan_to_num(0.0)
-    out = torch.einsum("thm,tmhc->thc", p, v[idx])
-    dq, dk, dv = torch.autograd.grad(out, (q, k, v), go)
-    return out.detach(), dq, dk, dv
+    if rows >= n:
+        out = chunk(q, k, v, 0, n)
+        dq, dk, dv = torch.autograd.grad(out, (q, k, v), go)
+        return out.detach(), dq, dk, dv
+    out, dq = torch.empty_like(q), torch.empty_like(q)
+    dk32 = torch.zeros(q.shape, dtype=torch.promote_types(q.dtype, torch.float32), device=q.device)
+    dv32 = torch.zeros_like(dk32)
+    for lo in range(0, n, rows):
+        hi = min(n, lo + rows)
+        qc = q.detach()[lo:hi].requires_grad_(True)
+        oc = chunk(qc, k, v, lo, hi)
+        gq, gk, gv = torch.autograd.grad(oc, (qc, k, v), go[lo:hi])
+        out[lo:hi], dq[lo:hi] = oc.detach(), gq
+        dk32 += gk.to(dk32.dtype)
+        dv32 += gv.to(dv32.dtype)
+    return out, dq, dk32.to(q.dtype), dv32.to(q.dtype)
 
 
 # ---------------------------------------------------------------------------------------
@@ -276,12 +306,20 @@ def rig_grid(request) -> CylinderGrid:
     )
 
 
+# Above this many tokens the float64 torch reference runs on the GPU (on the CPU it took 36 s
+# of the 4x float32 test on an H200's 16 cores).
+REFERENCE_ON_GPU_TOKENS = 50_000
+
+
 def _reference_fwd_bwd(q, k, v, grid, go):
-    """Float64 results of the torch reference on the CPU."""
-    cpu = _grid_to(grid, "cpu")
-    return _fwd_bwd(
-        q.double().cpu(), k.double().cpu(), v.double().cpu(), cpu, go.double().cpu(), "torch"
+    """Float64 results (on the CPU) of the torch reference, computed on the CPU, or on the
+    GPU (the same backend, in float64) for rigs above REFERENCE_ON_GPU_TOKENS tokens."""
+    dev = DEV if grid.n_tokens > REFERENCE_ON_GPU_TOKENS else torch.device("cpu")
+    ref = _fwd_bwd(
+        *(x.double().to(dev) for x in (q, k, v)), _grid_to(grid, dev), go.double().to(dev),
+        "torch",
     )
+    return tuple(x.cpu() for x in ref)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
@@ -306,8 +344,6 @@ def test_attention_matches_reference_fp(rig_grid, dtype):
 
 @pytest.mark.parametrize("dtype", LOW)
 def test_attention_low_precision_within_twice_torch_eager(rig_grid, dtype):
-    if rig_grid.n_tokens > 50_000:
-        pytest.skip("the padded eager baseline is too large at 4x")
     q, k, v = _qkv(rig_grid.n_tokens, 8, 48, dtype, 2)
     go = torch.randn_like(q)
     got = _fwd_bwd(q, k, v, rig_grid, go, "cuda")
@@ -810,8 +846,6 @@ def test_tiled_backward_heads_per_block(monkeypatch, n, n_theta, n_h, dim, heads
 @pytest.mark.parametrize("dtype", LOW)
 def test_tiled_backward_matches_reference_on_rigs(rig_grid, dtype):
     op = _tiled_bwd_or_skip()
-    if rig_grid.n_tokens > 50_000:
-        pytest.skip("the padded eager baseline is too large at 4x")
     _check_tiled_bwd(
         op, rig_grid, 8, 48, dtype, 13, lambda q, k, v, go: _eager_lowp(q, k, v, rig_grid, go)[1:]
     )
