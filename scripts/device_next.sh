@@ -12,7 +12,8 @@
 # file order. Files come back through scripts/device_call.sh ($OUT/all.tar.gz, summaries).
 # Pick the size from `status`'s budget_left_s: full (timeout_s 600) from 800 s, medium
 # (timeout_s 450) from 620 s, short (timeout_s 300) from 460 s, tiny (timeout_s 230) from
-# 330 s (a start was refused at 305 s left), goals (timeout_s 260) from 340 s.
+# 330 s (a start was refused at 305 s left), goals (timeout_s 260) from 400 s
+# (at 371 s left a failed H100 start cost 180 s and the H200 was then refused).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 size=${1:-short}
