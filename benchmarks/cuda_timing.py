@@ -13,8 +13,7 @@ the tiled kernels with one head per block (``fwd_tiled_h1_ms``, ``bwd_tiled_h1_m
 CROSSDEPTH_OPS_CUDA_TILED_HEADS=1) and with strips of 1, 2, 4 and 8 cells (``fwd_tiled_s4_ms``
 ...; CROSSDEPTH_OPS_CUDA_TILED_STRIP), and in sorted space (``*_tiled_sorted_ms``,
 CROSSDEPTH_OPS_CUDA_TILED_SORTED=1; with one head per block ``*_tiled_sorted_h1_ms``).
-CUDA_TIMING_CONFIGS and CUDA_TIMING_VARIANTS pick
-subsets.
+CUDA_TIMING_CONFIGS and CUDA_TIMING_VARIANTS pick subsets.
 At 1M only the attention kernels are timed. The JSON is rewritten after every config.
 """
 

@@ -8,8 +8,8 @@
 #   bash scripts/device_next.sh goals    # ~4 min: the report's goal rows only (ours, dense SDPA,
 #                                        #   exact Flex) on paper and 4x
 # Each builds (sm_90); the test sizes run the CUDA tests with the sanitizers beside them, the
-# ones listed in scripts/gpu_tests_pending.txt (when it exists: never run on a GPU) first, then the rest in
-# file order. Files come back through scripts/device_call.sh ($OUT/all.tar.gz, summaries).
+# ones listed in scripts/gpu_tests_pending.txt (when it exists: never run on a GPU) first,
+# then the rest in file order; report and goals run the benchmark report. Files come back through scripts/device_call.sh ($OUT/all.tar.gz, summaries).
 # Pick the size from `status`'s budget_left_s: full (timeout_s 600) from 800 s, medium
 # (timeout_s 450) from 620 s, short (timeout_s 300) from 460 s, tiny (timeout_s 230) from
 # 330 s (a start was refused at 305 s left), goals (timeout_s 260) from 400 s
@@ -44,17 +44,20 @@ case $size in
     report)
         limit=560
         export T_BUILD=120 T_BENCH=420 BENCH_ARGS="--configs paper,4x"
-        exec bash scripts/device_call.sh "$limit" bash scripts/device_run.sh build bench
+        after=bench
         ;;
     goals)
         limit=240
         export T_BUILD=105 T_BENCH=125
         export BENCH_ARGS="--configs paper,4x --methods ours[cuda],sdpa_dense,sdpa_dense_auto,flex_exact --budget-s 100"
-        exec bash scripts/device_call.sh "$limit" bash scripts/device_run.sh build bench
+        after=bench
         ;;
     *)
         echo "usage: device_next.sh full|medium|short|tiny|report|goals"; exit 2 ;;
 esac
+if [ "$after" = bench ]; then  # the report sizes: build, then the report, no tests
+    exec bash scripts/device_call.sh "$limit" bash scripts/device_run.sh build bench
+fi
 
 # Every test id of $all_tests (collected without the extension: the ids do not depend on it),
 # the pending ones first; the plain paths when collecting fails.

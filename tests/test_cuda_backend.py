@@ -99,9 +99,9 @@ def _eager_lowp(q, k, v, grid, go, gather_elements=EAGER_GATHER_ELEMENTS):
 
     Returns (out, dq, dk, dv), the low-precision baseline SPEC.md measures kernels against.
     Queries go in chunks whose padded (rows, M, H, C) gather holds at most
-    ``gather_elements`` values. Where that takes more than one chunk, the chunks' dk and dv
-    are summed in float32 (float64 for float64) and rounded once at the end, where a single
-    eager call accumulates them in q's dtype: a baseline no looser than the unchunked one.
+    ``gather_elements`` values. The chunks' dk and dv are summed in float32 (float64 for
+    float64) and rounded once at the end: for one chunk that is exactly one eager call; for
+    several, where one eager call would accumulate them in q's dtype, a baseline no looser.
     """
     nbr_off, nbr_idx = cdo.window_neighbors(grid, backend="cuda")
     count = nbr_off[1:] - nbr_off[:-1]
@@ -109,35 +109,26 @@ def _eager_lowp(q, k, v, grid, go, gather_elements=EAGER_GATHER_ELEMENTS):
     m = max(int(count.max()), 1) if n else 1
     rows = max(1, gather_elements // (m * h * c))
     scale = c**-0.5
-
-    def chunk(qc, kk, vv, lo, hi):
-        cnt = count[lo:hi]
-        slot = torch.arange(m, device=DEV)
-        mask = slot[None, :] < cnt[:, None]
-        idx = torch.where(mask, nbr_off[lo:hi, None] + slot[None, :], 0)
-        idx = nbr_idx[idx.clamp(max=max(nbr_idx.numel() - 1, 0))] if nbr_idx.numel() else idx
-        s = torch.einsum("thc,tmhc->thm", qc, kk[idx]) * scale
-        s = s.masked_fill(~mask[:, None, :], -math.inf)
-        p = torch.softmax(s, dim=-1).nan_to_num(0.0)
-        return torch.einsum("thm,tmhc->thc", p, vv[idx])
-
-    q, k, v = (x.detach().requires_grad_(True) for x in (q, k, v))
-    if rows >= n:
-        out = chunk(q, k, v, 0, n)
-        dq, dk, dv = torch.autograd.grad(out, (q, k, v), go)
-        return out.detach(), dq, dk, dv
+    slot = torch.arange(m, device=DEV)
+    k, v = (x.detach().requires_grad_(True) for x in (k, v))
     out, dq = torch.empty_like(q), torch.empty_like(q)
-    dk32 = torch.zeros(q.shape, dtype=torch.promote_types(q.dtype, torch.float32), device=q.device)
-    dv32 = torch.zeros_like(dk32)
+    dk = torch.zeros(q.shape, dtype=torch.promote_types(q.dtype, torch.float32), device=q.device)
+    dv = torch.zeros_like(dk)
     for lo in range(0, n, rows):
         hi = min(n, lo + rows)
+        mask = slot[None, :] < count[lo:hi, None]
+        idx = torch.where(mask, nbr_off[lo:hi, None] + slot[None, :], 0)
+        idx = nbr_idx[idx.clamp(max=max(nbr_idx.numel() - 1, 0))] if nbr_idx.numel() else idx
         qc = q.detach()[lo:hi].requires_grad_(True)
-        oc = chunk(qc, k, v, lo, hi)
+        s = torch.einsum("thc,tmhc->thm", qc, k[idx]) * scale
+        s = s.masked_fill(~mask[:, None, :], -math.inf)
+        p = torch.softmax(s, dim=-1).nan_to_num(0.0)
+        oc = torch.einsum("thm,tmhc->thc", p, v[idx])
         gq, gk, gv = torch.autograd.grad(oc, (qc, k, v), go[lo:hi])
         out[lo:hi], dq[lo:hi] = oc.detach(), gq
-        dk32 += gk.to(dk32.dtype)
-        dv32 += gv.to(dv32.dtype)
-    return out, dq, dk32.to(q.dtype), dv32.to(q.dtype)
+        dk += gk.to(dk.dtype)
+        dv += gv.to(dv.dtype)
+    return out, dq, dk.to(q.dtype), dv.to(q.dtype)
 
 
 # ---------------------------------------------------------------------------------------
