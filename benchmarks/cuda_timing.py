@@ -12,7 +12,9 @@ below 1M also the warp kernels with the narrow lane choice (``fwd_warp_narrow_ms
 the tiled kernels with one head per block (``fwd_tiled_h1_ms``, ``bwd_tiled_h1_ms``;
 CROSSDEPTH_OPS_CUDA_TILED_HEADS=1) and with strips of 1, 2, 4 and 8 cells (``fwd_tiled_s4_ms``
 ...; CROSSDEPTH_OPS_CUDA_TILED_STRIP), and in sorted space (``*_tiled_sorted_ms``,
-CROSSDEPTH_OPS_CUDA_TILED_SORTED=1; with one head per block ``*_tiled_sorted_h1_ms``).
+CROSSDEPTH_OPS_CUDA_TILED_SORTED=1; with one head per block ``*_tiled_sorted_h1_ms``), and
+with eight warps per block (``*_tiled_w8_ms``, its own automatic layout, and with strips of
+2 and 4 cells, ``*_tiled_w8_s2_ms``, ``*_tiled_w8_s4_ms``; CROSSDEPTH_OPS_CUDA_TILED_WARPS=8).
 CUDA_TIMING_CONFIGS and CUDA_TIMING_VARIANTS pick subsets.
 At 1M only the attention kernels are timed. The JSON is rewritten after every config.
 """
@@ -57,7 +59,8 @@ def bench(fn: Callable[[], object], iters: int = 200, warm: int = 20) -> float:
 # without the wide lane groups); "tiled_h1" the tiled kernels with one head per block
 # (CROSSDEPTH_OPS_CUDA_TILED_HEADS=1, the block layout before change 6).
 # "tiled_s<S>" the tiled kernels with strips of S cells (CROSSDEPTH_OPS_CUDA_TILED_STRIP=S;
-# "tiled" is the automatic width). CUDA_TIMING_VARIANTS (comma-separated names) times a subset;
+# "tiled" is the automatic width); "tiled_w8*" with eight warps per block
+# (CROSSDEPTH_OPS_CUDA_TILED_WARPS=8). CUDA_TIMING_VARIANTS (comma-separated names) times a subset;
 # "warp" and "tiled" always run (the relative differences compare them).
 ALL_VARIANTS = {
     "warp": {},
@@ -68,6 +71,9 @@ ALL_VARIANTS = {
     "tiled_sorted": {"CROSSDEPTH_OPS_CUDA_TILED_SORTED": "1"},
     "tiled_sorted_h1": {"CROSSDEPTH_OPS_CUDA_TILED_SORTED": "1",
                         "CROSSDEPTH_OPS_CUDA_TILED_HEADS": "1"},
+    "tiled_w8": {"CROSSDEPTH_OPS_CUDA_TILED_WARPS": "8"},
+    **{f"tiled_w8_s{s}": {"CROSSDEPTH_OPS_CUDA_TILED_WARPS": "8",
+                          "CROSSDEPTH_OPS_CUDA_TILED_STRIP": str(s)} for s in (2, 4)},
 }
 _chosen = os.environ.get("CUDA_TIMING_VARIANTS")
 VARIANTS = {

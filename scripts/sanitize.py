@@ -53,15 +53,17 @@ def run_ops() -> None:
         q, k_, v = (torch.randn(n, 2, 48, generator=g).to(dev, torch.bfloat16) for _ in range(3))
         geo = (cell, image_id, order, offsets, n_theta, n_h, window, True, 0.2)
         ops = torch.ops.crossdepth_ops
-        # strips of 1, 3 and 4 cells, in token and in sorted space
-        for strip, sorted_space in (("1", "0"), ("3", "1"), ("4", "0"), ("4", "1")):
+        # strips of 1, 3 and 4 cells, in token and in sorted space, with 4 and 8 warps per block
+        for strip, sorted_space, warps in (("1", "0", "4"), ("3", "1", "4"), ("4", "0", "4"),
+                                           ("4", "1", "4"), ("1", "0", "8"), ("4", "1", "8")):
             os.environ["CROSSDEPTH_OPS_CUDA_TILED_STRIP"] = strip
             os.environ["CROSSDEPTH_OPS_CUDA_TILED_SORTED"] = sorted_space
+            os.environ["CROSSDEPTH_OPS_CUDA_TILED_WARPS"] = warps
             out, lse = ops.cuda_windowed_attention_fwd_tiled(q, k_, v, *geo)
             ops.cuda_windowed_attention_bwd_tiled(torch.randn_like(out), q, k_, v, out, lse,
                                                   *geo)
-        for name in ("CROSSDEPTH_OPS_CUDA_TILED_STRIP", "CROSSDEPTH_OPS_CUDA_TILED_SORTED"):
-            os.environ.pop(name)
+        for name in ("STRIP", "SORTED", "WARPS"):
+            os.environ.pop(f"CROSSDEPTH_OPS_CUDA_TILED_{name}")
     torch.cuda.synchronize()
     print("crossdepth_ops sanitize workload: done")
 

@@ -960,6 +960,64 @@ def test_tiled_strips_heads_per_block_bit_identical(monkeypatch):
         _assert_tiled_bit_equal(results[g_], results["1"], f"{g_} heads per block differ from 1")
 
 
+@pytest.mark.parametrize(
+    ("n", "n_theta", "n_h", "window", "dim", "heads", "layouts"),
+    [
+        # (S, G) forced; 30 tokens per cell: two tiles per cell, four rounds of 4 warps at G = 4
+        (3600, 40, 3, 5, 48, 8, (("1", "1"), ("1", "2"), ("1", "4"), ("2", "2"), ("4", "1"))),
+        # 2 tokens per cell, the 4x occupancy: strips of 8 fill one or two tiles
+        (960, 60, 8, 5, 48, 8, (("4", "4"), ("8", "4"), ("8", "2"), ("16", "4"))),
+        # C = 32 and 64, partial head groups, clamped strips, empty strips
+        (1500, 13, 3, 3, 32, 3, (("1", "4"), ("3", "2"), ("8", "4"))),
+        (400, 30, 5, 5, 64, 5, (("1", "2"), ("8", "4"))),
+    ],
+)
+def test_tiled_eight_warps_bit_identical(monkeypatch, n, n_theta, n_h, window, dim, heads,
+                                         layouts):
+    """Eight warps per block (CROSSDEPTH_OPS_CUDA_TILED_WARPS=8) change how many units a block
+    runs per round, not the arithmetic: forward and backward bit-identical to four warps for
+    each forced strip width and heads per block, in token and sorted space."""
+    fwd, bwd = _tiled_or_skip(), _tiled_bwd_or_skip()
+    grid = _dense_grid(n, n_theta, n_h, window, n_images=3, seed=n + dim)
+    q, k, v = _qkv(grid.n_tokens, heads, dim, torch.bfloat16, n)
+    go = torch.randn_like(q)
+    scale = dim**-0.5
+    for sorted_space in ("0", "1"):
+        monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_SORTED", sorted_space)
+        for strip, g_ in layouts:
+            monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_STRIP", strip)
+            monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_HEADS", g_)
+            got = {}
+            for warps in ("4", "8"):
+                monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_WARPS", warps)
+                got[warps] = _tiled_fwd_bwd(fwd, bwd, q, k, v, go, grid, scale)
+            _assert_tiled_bit_equal(got["8"], got["4"],
+                                    f"8 warps differ from 4 (S = {strip}, G = {g_}, "
+                                    f"sorted {sorted_space})")
+
+
+@pytest.mark.parametrize("dtype", LOW)
+def test_tiled_eight_warps_match_reference_on_rigs(monkeypatch, rig_grid, dtype):
+    """Through the public op with both tiled kernels forced, eight warps per block and their
+    automatic layout (strips up to twice as full): within twice torch's own eager error on
+    the rigs, 4x included."""
+    _tiled_or_skip(), _tiled_bwd_or_skip()
+    for name, val in (("FWD", "tiled"), ("BWD", "tiled"), ("TILED_WARPS", "8")):
+        monkeypatch.setenv(f"CROSSDEPTH_OPS_CUDA_{name}", val)
+    for name in ("TILED_STRIP", "TILED_HEADS", "TILED_SORTED"):
+        monkeypatch.delenv(f"CROSSDEPTH_OPS_CUDA_{name}", raising=False)
+    q, k, v = _qkv(rig_grid.n_tokens, 8, 48, dtype, 2)
+    go = torch.randn_like(q)
+    got = _fwd_bwd(q, k, v, rig_grid, go, "cuda")
+    ref = _reference_fwd_bwd(q, k, v, rig_grid, go)
+    eager = _eager_lowp(q, k, v, rig_grid, go)
+    for name, g, e, r in zip(
+        ("out", "dq", "dk", "dv"), (got[0], *got[2:]), eager, (ref[0], *ref[2:]), strict=True
+    ):
+        err, base = rel_err(g, r), rel_err(e, r)
+        assert err <= 2e-2 and err <= 2 * base, f"{name}: {err:.2e} vs eager {base:.2e}"
+
+
 def _layout_op():
     op = getattr(torch.ops.crossdepth_ops, "cuda_tiled_layout", None)
     if op is None:
@@ -968,25 +1026,36 @@ def _layout_op():
 
 
 @pytest.mark.parametrize(
-    ("tokens", "n_theta", "n_h", "window", "env", "expected"),
+    ("tokens", "n_theta", "n_h", "window", "env", "warps", "expected"),
     [
-        (5_760, 360, 128, 5, None, (8, 4, 45 * 128)),  # paper: 0.125 tokens per cell
-        (92_160, 360, 128, 5, None, (4, 4, 90 * 128)),  # 4x: 2 per cell
-        (1_044_480, 360, 128, 5, None, (1, 2, 360 * 128)),  # 1M: 22.7 per cell
-        (4_000_000, 360, 128, 5, None, (1, 1, 360 * 128)),
-        (10, 9, 2, 7, None, (3, 4, 3 * 2)),  # S + 2r <= n_theta: 8 clamped to 3 (3 + 6 <= 9)
-        (10, 3, 2, 5, None, (1, 4, 3 * 2)),  # no strip fits: 1
-        (100, 3, 2, 5, None, (1, 2, 3 * 2)),  # 17 per cell: two tiles, G = 2
-        (92_160, 360, 128, 5, "16", (16, 2, 23 * 128)),  # forced; 360 = 22 x 16 + 8
-        (92_160, 13, 4, 5, "16", (9, 1, 2 * 4)),  # forced, clamped to 13 - 4
+        # (S, G, n_strips, W); W = 4 warps per block unless CROSSDEPTH_OPS_CUDA_TILED_WARPS=8
+        (5_760, 360, 128, 5, None, "4", (8, 4, 45 * 128, 4)),  # paper: 0.125 tokens per cell
+        (92_160, 360, 128, 5, None, "4", (4, 4, 90 * 128, 4)),  # 4x: 2 per cell
+        (1_044_480, 360, 128, 5, None, "4", (1, 2, 360 * 128, 4)),  # 1M: 22.7 per cell
+        (4_000_000, 360, 128, 5, None, "4", (1, 1, 360 * 128, 4)),
+        (10, 9, 2, 7, None, "4", (3, 4, 3 * 2, 4)),  # S + 2r <= n_theta: 8 clamped to 3
+        (10, 3, 2, 5, None, "4", (1, 4, 3 * 2, 4)),  # no strip fits: 1
+        (100, 3, 2, 5, None, "4", (1, 2, 3 * 2, 4)),  # 17 per cell: two tiles, G = 2
+        (92_160, 360, 128, 5, "16", "4", (16, 2, 23 * 128, 4)),  # forced; 360 = 22 x 16 + 8
+        (92_160, 13, 4, 5, "16", "4", (9, 1, 2 * 4, 4)),  # forced, clamped to 13 - 4
+        (92_160, 360, 128, 5, None, "x", (4, 4, 90 * 128, 4)),  # not 8: W = 4
+        # W = 8: strips of at most 16 tokens on average, G = 4 up to two tiles, 2 up to four
+        (5_760, 360, 128, 5, None, "8", (8, 4, 45 * 128, 8)),
+        (92_160, 360, 128, 5, None, "8", (8, 4, 45 * 128, 8)),  # 4x: 16 per strip of 8
+        (1_044_480, 360, 128, 5, None, "8", (1, 4, 360 * 128, 8)),  # 1M: two tiles
+        (1_044_480, 360, 128, 5, "2", "8", (2, 2, 180 * 128, 8)),  # three tiles
+        (1_044_480, 360, 128, 5, "4", "8", (4, 1, 90 * 128, 8)),  # six tiles
+        (100, 3, 2, 5, None, "8", (1, 4, 3 * 2, 8)),  # 17 per cell: two tiles, G = 4
     ],
 )
 def test_tiled_layout_follows_mean_occupancy(monkeypatch, tokens, n_theta, n_h, window, env,
-                                             expected):
-    """Strip width S: the largest of 8, 4, 2 with at most 8 tokens per strip on average (else
-    1), at most n_theta - 2r; heads per block G from the tiles per strip (8 heads, C = 48)."""
+                                             warps, expected):
+    """Strip width S: the largest of 8, 4, 2 with at most 2 W tokens per strip on average
+    (else 1), at most n_theta - 2r; heads per block G from the tiles per strip (8 heads,
+    C = 48) and the warps per block W."""
     op = _layout_op()
     monkeypatch.delenv("CROSSDEPTH_OPS_CUDA_TILED_HEADS", raising=False)
+    monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_WARPS", warps)
     if env is None:
         monkeypatch.delenv("CROSSDEPTH_OPS_CUDA_TILED_STRIP", raising=False)
     else:

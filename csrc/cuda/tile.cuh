@@ -24,14 +24,20 @@ namespace crossdepth_ops {
 namespace cuda {
 namespace tile {
 
+// Warps per block W of the tiled kernels: 4 by default, 8 on request (tiled_warps). The
+// kernels and the block-wide helpers below take W (or its thread count) as a template
+// argument; kTileWarps is the default.
 constexpr int kTileWarps = 4;
 constexpr int kTileThreads = kTileWarps * kWarpSize;
 // Blocks per SM the tiled forward's registers are budgeted for: 4 (up to 128 registers) for
 // C <= 48, 3 (up to 170) for C <= 96, 2 above. At C = 48, 128 registers spill 8-12 bytes in
 // the key loop, but a budget of 3 blocks (156-160 registers, no spill) ran the 1M forward
 // 1.2x slower (H100, run 3): the kernel is latency-bound and the fourth block hides more.
-template <int C>
-constexpr int kTileMinBlocks = C > 96 ? 2 : (C > 48 ? 3 : 4);
+// With W = 8 warps per block, half the blocks (at least 1) for the same warps per SM.
+constexpr int tile_min_blocks(int C, int W) {
+  const int blocks = (C > 96 ? 2 : (C > 48 ? 3 : 4)) * kTileWarps / W;
+  return blocks > 0 ? blocks : 1;
+}
 constexpr int kRowsPerWarp = 16;
 constexpr int kKeyChunk = 64;
 constexpr int kMaxRanges = 64;  // 2 per window row: window <= 31
@@ -161,12 +167,12 @@ constexpr int kLd = C + 8;
 // The block past the last strip (blockIdx.x == n_strips) zeroes, for head h, the rows
 // (s * H + h) * C of a (and of b when not null) of the tokens sorted past offsets[n_cells],
 // and sets lse[s * H + h] = -inf when lse is not null.
-template <typename scalar_t, int C>
+template <typename scalar_t, int C, int kThreads = kTileThreads>
 __device__ __forceinline__ void zero_off_grid(const int64_t* __restrict__ offsets,
                                               const int64_t* __restrict__ order, int64_t n_cells,
                                               int64_t T, int64_t H, int64_t h, scalar_t* a,
                                               scalar_t* b, float* lse) {
-  for (int64_t p = offsets[n_cells] + threadIdx.x; p < T; p += kTileThreads) {
+  for (int64_t p = offsets[n_cells] + threadIdx.x; p < T; p += kThreads) {
     const int64_t s = order[p];
     const int64_t row = (s * H + h) * C;
 #pragma unroll
@@ -236,7 +242,7 @@ __device__ __forceinline__ uint32_t chunk_mask(const RowTokens& rt, const int* s
 }
 
 // A block's work units with G heads per block: (16-row tile, head) pairs of the cell's rows
-// [qb, qe), head fastest, one per warp per pass (kTileWarps per pass).
+// [qb, qe), head fastest, one per warp per pass (W per pass).
 __device__ __forceinline__ int64_t tile_units(int64_t qb, int64_t qe, int n_heads) {
   return ((qe - qb + kRowsPerWarp - 1) / kRowsPerWarp) * n_heads;
 }
@@ -339,7 +345,7 @@ __device__ __forceinline__ int64_t stage_chunk_token_sorted(int tid, int64_t k0,
 // The whole block, sorted space: stage_chunk_rows from the gathered ys1, ys2 at the sorted
 // positions of window keys k0 .. k0 + 63, each thread finding its keys' positions itself
 // (no staged token needed first).
-template <typename scalar_t, int C, int G>
+template <typename scalar_t, int C, int G, int kThreads = kTileThreads>
 __device__ __forceinline__ void stage_chunk_rows_sorted(int64_t k0, int64_t n_keys,
                                                         const int64_t* begin,
                                                         const int64_t* start,
@@ -349,7 +355,7 @@ __device__ __forceinline__ void stage_chunk_rows_sorted(int64_t k0, int64_t n_ke
                                                         scalar_t* sY1, scalar_t* sY2) {
   constexpr int VPR = C / 8;
   constexpr int VPK = G * VPR;
-  for (int i = threadIdx.x; i < kKeyChunk * VPK; i += kTileThreads) {
+  for (int i = threadIdx.x; i < kKeyChunk * VPK; i += kThreads) {
     const int key = i / VPK;
     const int hh = (i % VPK) / VPR;
     const int vec = i % VPR;
@@ -371,7 +377,7 @@ __device__ __forceinline__ void stage_chunk_rows_sorted(int64_t k0, int64_t n_ke
 // and y2 of the chunk's tokens sTok into sY1 and sY2, head-major ([G][kKeyChunk][kLd<C>]), as
 // 16-byte vectors; zeros past the window. One key's heads are adjacent in memory, so a key's
 // G * C elements load as one contiguous run.
-template <typename scalar_t, int C, int G>
+template <typename scalar_t, int C, int G, int kThreads = kTileThreads>
 __device__ __forceinline__ void stage_chunk_rows(const int64_t* sTok,
                                                  const scalar_t* __restrict__ y1,
                                                  const scalar_t* __restrict__ y2, int64_t H,
@@ -379,7 +385,7 @@ __device__ __forceinline__ void stage_chunk_rows(const int64_t* sTok,
                                                  scalar_t* sY2) {
   constexpr int VPR = C / 8;  // 16-byte vectors per row
   constexpr int VPK = G * VPR;  // per key
-  for (int i = threadIdx.x; i < kKeyChunk * VPK; i += kTileThreads) {
+  for (int i = threadIdx.x; i < kKeyChunk * VPK; i += kThreads) {
     const int key = i / VPK;
     const int hh = (i % VPK) / VPR;
     const int vec = i % VPR;
@@ -587,16 +593,24 @@ inline void allow_dynamic_smem(Kernel kernel, size_t bytes, int device,
   done.fetch_or(bit, std::memory_order_relaxed);
 }
 
+// Warps per block W of the tiled kernels (forward and both backward passes): 4, or 8 with
+// CROSSDEPTH_OPS_CUDA_TILED_WARPS=8 (read on every call; any other value keeps 4). A block
+// runs its (16-row tile, head) units W at a time and stages the window's chunks once per W
+// units, so with 8 warps a strip of up to twice the rows (or heads) stages its window once.
+// The result does not depend on W (same chunks, same order, same arithmetic per row and head).
+inline int tiled_warps() { return env_is("CROSSDEPTH_OPS_CUDA_TILED_WARPS", "8") ? 8 : 4; }
+
 // Cells per strip S of the tiled kernels (forward and both backward passes; see Strip). A
 // block takes one strip, so S cells share one staged window: (S + 2r)(2r + 1) window cells
 // instead of S (2r + 1)^2, and a strip of S sparse cells fills 16-row tiles that one cell
 // would leave mostly empty. S from the mean occupancy T / n_cells (host values, no sync): the
-// largest of 8, 4, 2 whose strips hold at most 8 tokens on average, else 1; a strip's window
-// must fit around the cylinder (S + 2r <= n_theta), else S = 1.
+// largest of 8, 4, 2 whose strips hold at most 2 W tokens on average (8 with W = 4 warps per
+// block, 16 with 8), else 1; a strip's window must fit around the cylinder (S + 2r <=
+// n_theta), else S = 1.
 // CROSSDEPTH_OPS_CUDA_TILED_STRIP=1..16 forces one (tests, benchmarks; read on every call,
 // clamped to what fits). Results depend on S only through the order of the window's keys in
 // the online softmax (within the low-precision tolerance; deterministic for each S).
-inline int tiled_strip_cells(int64_t T, const WindowGeom& g) {
+inline int tiled_strip_cells(int64_t T, const WindowGeom& g, int warps) {
   int strip = 1;
   const char* env = std::getenv("CROSSDEPTH_OPS_CUDA_TILED_STRIP");
   const int forced = env != nullptr ? std::atoi(env) : 0;
@@ -604,7 +618,7 @@ inline int tiled_strip_cells(int64_t T, const WindowGeom& g) {
     strip = forced;
   } else if (g.n_cells > 0) {
     for (int s = 8; s >= 2; s /= 2) {
-      if (T * s <= 8 * g.n_cells) {
+      if (T * s <= 2 * warps * g.n_cells) {
         strip = s;
         break;
       }
@@ -615,14 +629,15 @@ inline int tiled_strip_cells(int64_t T, const WindowGeom& g) {
 }
 
 // Heads per block G (1, 2 or 4) of the tiled kernels (forward and both backward passes). A
-// block's 4 warps take (16-row tile, head) units; with G heads a strip of up to 64 / G tokens
-// keeps all 4 warps busy and stages each chunk's tokens once for G heads instead of once per
-// head. G is set from the mean strip occupancy S T / n_cells (host values, no sync): 4 when a
-// strip's tokens fit one tile, 2 for two, else 1; no more than H needs, and at most 2 for
-// C > 64 (shared memory). The result does not depend on G (same chunks, same order, same
-// arithmetic per row and head). CROSSDEPTH_OPS_CUDA_TILED_HEADS=1|2|4 forces one (tests,
-// benchmarks; read on every call).
-inline int tiled_heads_per_block(int64_t T, int64_t H, int64_t C, int64_t n_cells, int strip) {
+// block's W warps take (16-row tile, head) units; with G heads a strip of up to 16 W / G
+// tokens keeps all W warps busy and stages each chunk's tokens once for G heads instead of
+// once per head. G is set from the mean strip occupancy S T / n_cells (host values, no sync):
+// 4 when a strip's tokens fit W / 4 tiles, 2 for W / 2, else 1; no more than H needs, and at
+// most 2 for C > 64 (shared memory). The result does not depend on G (same chunks, same
+// order, same arithmetic per row and head). CROSSDEPTH_OPS_CUDA_TILED_HEADS=1|2|4 forces one
+// (tests, benchmarks; read on every call).
+inline int tiled_heads_per_block(int64_t T, int64_t H, int64_t C, int64_t n_cells, int strip,
+                                 int warps) {
   int heads = 1;
   const char* env = std::getenv("CROSSDEPTH_OPS_CUDA_TILED_HEADS");
   if (env != nullptr && (std::strcmp(env, "1") == 0 || std::strcmp(env, "2") == 0 ||
@@ -631,7 +646,7 @@ inline int tiled_heads_per_block(int64_t T, int64_t H, int64_t C, int64_t n_cell
   } else if (n_cells > 0) {
     const int64_t tiles =
         (T * strip + n_cells * kRowsPerWarp - 1) / (n_cells * kRowsPerWarp);
-    heads = tiles <= 1 ? 4 : tiles == 2 ? 2 : 1;
+    heads = tiles <= warps / 4 ? 4 : tiles <= warps / 2 ? 2 : 1;
     while (heads > 1 && heads / 2 >= H) heads /= 2;  // no block of mostly absent heads
   }
   if (C > 64 && heads > 2) heads = 2;
@@ -639,31 +654,40 @@ inline int tiled_heads_per_block(int64_t T, int64_t H, int64_t C, int64_t n_cell
 }
 
 // The launch layout of the tiled kernels: S cells per strip, strips per grid row, strips in
-// all (blocks along x, plus one block for the tokens off the grid) and G heads per block.
+// all (blocks along x, plus one block for the tokens off the grid), G heads per block and W
+// warps per block.
 struct TiledLayout {
   int strip;
   int64_t strips_per_row;
   int64_t n_strips;
   int heads;
+  int warps;
 };
 
 inline TiledLayout tiled_layout(int64_t T, int64_t H, int64_t C, const WindowGeom& g) {
   TiledLayout l{};
-  l.strip = tiled_strip_cells(T, g);
+  l.warps = tiled_warps();
+  l.strip = tiled_strip_cells(T, g, l.warps);
   l.strips_per_row = (g.n_theta + l.strip - 1) / l.strip;
   l.n_strips = g.n_cells / g.n_theta * l.strips_per_row;
-  l.heads = tiled_heads_per_block(T, H, C, g.n_cells, l.strip);
+  l.heads = tiled_heads_per_block(T, H, C, g.n_cells, l.strip, l.warps);
   return l;
 }
 
-// Calls fn(std::integral_constant<int, G>) for the layout's heads per block G.
+// Calls fn(std::integral_constant<int, G>{}, std::integral_constant<int, W>{}) for the
+// layout's heads per block G and warps per block W.
 template <typename Fn>
-void dispatch_tile_heads(const TiledLayout& layout, Fn&& fn) {
-  switch (layout.heads) {
-    case 4: return fn(std::integral_constant<int, 4>{});
-    case 2: return fn(std::integral_constant<int, 2>{});
-    default: return fn(std::integral_constant<int, 1>{});
-  }
+void dispatch_tile_layout(const TiledLayout& layout, Fn&& fn) {
+  using std::integral_constant;
+  const auto with_heads = [&](auto warps) {
+    switch (layout.heads) {
+      case 4: return fn(integral_constant<int, 4>{}, warps);
+      case 2: return fn(integral_constant<int, 2>{}, warps);
+      default: return fn(integral_constant<int, 1>{}, warps);
+    }
+  };
+  if (layout.warps == 8) return with_heads(integral_constant<int, 8>{});
+  return with_heads(integral_constant<int, 4>{});
 }
 
 // Whether the tiled kernels run in sorted space (SortedSide): CROSSDEPTH_OPS_CUDA_TILED_SORTED

@@ -8,7 +8,7 @@
 // Returns dq, dk, dv (T, H, C) q.dtype; 0 for invalid tokens and tokens without candidates.
 //
 // Two launches of one tile kernel after D = rowsum(dO * O) (attention_delta), each with one
-// block of 4 warps per (strip of S cells, group of G heads; S and G as the tiled forward's,
+// block of W warps per (strip of S cells, group of G heads; S, G, W as the tiled forward's,
 // tile::tiled_layout), each warp on one (16-row tile, head) unit, walking the strip's
 // window in chunks of 64 tokens staged in shared memory (tokens once for the G heads), like
 // the tiled forward (pairs masked by column and camera; a warp skips chunks without a pair):
@@ -47,8 +47,8 @@ using namespace tile;
 
 // KV = false: the dQ pass (x1 = q, x2 = dO for rows; y1 = k, y2 = v staged; row stats).
 // KV = true:  the dK/dV pass (x1 = k, x2 = v for rows; y1 = q, y2 = dO staged; column stats).
-template <typename scalar_t, int C, bool KV, int G>
-__global__ void __launch_bounds__(kTileThreads)
+template <typename scalar_t, int C, bool KV, int G, int W>
+__global__ void __launch_bounds__(W * kWarpSize)
     attention_bwd_tiled_kernel(const scalar_t* __restrict__ x1, const scalar_t* __restrict__ x2,
                                const scalar_t* __restrict__ y1, const scalar_t* __restrict__ y2,
                                const float* __restrict__ lse, const float* __restrict__ delta,
@@ -91,7 +91,8 @@ __global__ void __launch_bounds__(kTileThreads)
 
   if (b == n_strips) {  // tokens off the grid: zero gradients
     for (int hh = 0; hh < n_heads; ++hh) {
-      zero_off_grid<scalar_t, C>(offsets, order, g.n_cells, T, H, h0 + hh, g1, g2, nullptr);
+      zero_off_grid<scalar_t, C, W * kWarpSize>(offsets, order, g.n_cells, T, H, h0 + hh, g1,
+                                               g2, nullptr);
     }
     return;
   }
@@ -107,7 +108,7 @@ __global__ void __launch_bounds__(kTileThreads)
 
   // Work units: (16-row tile, head) pairs (tile_units), one per warp per pass.
   const int64_t n_units = tile_units(qb, qe, n_heads);
-  for (int64_t u0 = 0; u0 < n_units; u0 += kTileWarps) {
+  for (int64_t u0 = 0; u0 < n_units; u0 += W) {
     const TileUnit u = tile_unit(u0, warp, n_units, n_heads, qb);
     const bool active = u.active;  // warp-uniform
     const int hh = u.hh;
@@ -158,11 +159,12 @@ __global__ void __launch_bounds__(kTileThreads)
         }
       }
       if (sorted) {  // y1, y2 gathered: the rows need no staged token
-        stage_chunk_rows_sorted<scalar_t, C, G>(k0, n_cols, sBegin, sStart, y1, y2, H, h0,
-                                                n_heads, sY1, sY2);
+        stage_chunk_rows_sorted<scalar_t, C, G, W * kWarpSize>(k0, n_cols, sBegin, sStart, y1,
+                                                               y2, H, h0, n_heads, sY1, sY2);
       } else {
         __syncthreads();
-        stage_chunk_rows<scalar_t, C, G>(sTok, y1, y2, H, h0, n_heads, sY1, sY2);
+        stage_chunk_rows<scalar_t, C, G, W * kWarpSize>(sTok, y1, y2, H, h0, n_heads, sY1,
+                                                        sY2);
       }
       __syncthreads();
       if (!active) continue;
@@ -199,7 +201,7 @@ __global__ void __launch_bounds__(kTileThreads)
   }
 }
 
-template <typename scalar_t, int C, bool KV, int G>
+template <typename scalar_t, int C, bool KV, int G, int W>
 void launch_pass(const at::Tensor& x1, const at::Tensor& x2, const at::Tensor& y1,
                  const at::Tensor& y2, const at::Tensor& lse, const at::Tensor& delta,
                  const at::Tensor& cell, const at::Tensor& image_id, const at::Tensor& order,
@@ -209,11 +211,11 @@ void launch_pass(const at::Tensor& x1, const at::Tensor& x2, const at::Tensor& y
   const int64_t T = x1.size(0), H = x1.size(1);
   const dim3 grid(static_cast<unsigned>(layout.n_strips + 1),
                   static_cast<unsigned>((H + G - 1) / G));
-  const auto kernel = attention_bwd_tiled_kernel<scalar_t, C, KV, G>;
+  const auto kernel = attention_bwd_tiled_kernel<scalar_t, C, KV, G, W>;
   const size_t smem = tiled_smem_bytes<C>(G);
   static std::atomic<uint64_t> smem_opted{0};
   allow_dynamic_smem(kernel, smem, x1.get_device(), smem_opted);
-  kernel<<<grid, kTileThreads, smem, at::cuda::getCurrentCUDAStream()>>>(
+  kernel<<<grid, W * kWarpSize, smem, at::cuda::getCurrentCUDAStream()>>>(
           x1.data_ptr<scalar_t>(), x2.data_ptr<scalar_t>(), y1.data_ptr<scalar_t>(),
           y2.data_ptr<scalar_t>(), lse.data_ptr<float>(), delta.data_ptr<float>(),
           cell.data_ptr<int64_t>(), image_id.data_ptr<int64_t>(), order.data_ptr<int64_t>(),
@@ -266,20 +268,21 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> attention_bwd_tiled(
     dispatch_tile_dim<kBwdMaxDim>(q.size(2), [&](auto cc) {
       constexpr int C = decltype(cc)::value;
       const TiledLayout layout = tiled_layout(q.size(0), q.size(1), C, g);
-      dispatch_tile_heads(layout, [&](auto heads) {
+      dispatch_tile_layout(layout, [&](auto heads, auto warps) {
         constexpr int G = decltype(heads)::value;
+        constexpr int W = decltype(warps)::value;
         if (sorted) {
           sorted_gather(kc, vc, ord, img, cells, g.n_theta, none, none, ys1, ys2, img_s, col_s,
                         none, none);
         }
-        launch_pass<scalar_t, C, false, G>(qc, go, sorted ? ys1 : kc, sorted ? ys2 : vc, lc,
+        launch_pass<scalar_t, C, false, G, W>(qc, go, sorted ? ys1 : kc, sorted ? ys2 : vc, lc,
                                            delta, cells, img, ord, offs, g, layout, sd_q,
                                            exclude_same_image, scale, dq, nullptr);
         if (sorted) {
           sorted_gather(qc, go, ord, img, cells, g.n_theta, lc, delta, ys1, ys2, none, none,
                         lse_s, delta_s);
         }
-        launch_pass<scalar_t, C, true, G>(kc, vc, sorted ? ys1 : qc, sorted ? ys2 : go, lc,
+        launch_pass<scalar_t, C, true, G, W>(kc, vc, sorted ? ys1 : qc, sorted ? ys2 : go, lc,
                                           delta, cells, img, ord, offs, g, layout, sd_kv,
                                           exclude_same_image, scale, dk, &dv);
       });

@@ -9,13 +9,13 @@
 //   n_theta, n_h, window (<= 31), exclude_same_image, scale: as in windowed_attention_fwd.
 // Returns out (T, H, C) q.dtype and lse (T, H) float32, as windowed_attention_fwd.
 //
-// Design (docs/backends.md "CUDA kernels"): one block of 4 warps per (strip of S cells of one
-// row, group of G heads), S and G from the mean occupancy (tile::tiled_layout). All queries
-// of a strip share one window (the union of their cells' windows), so the block walks its
-// ranges of sorted positions (at most 2 per window row) once per pass, in chunks of 64 keys:
-// it stages the
-// chunk's tokens once and their K and V rows of the G heads in shared memory, and every warp
-// takes one (16-query tile, head) unit and computes the scores of those queries against the
+// Design (docs/backends.md "CUDA kernels"): one block of W warps (4; 8 on request) per (strip
+// of S cells of one row, group of G heads), S and G from the mean occupancy
+// (tile::tiled_layout). All queries of a strip share one window (the union of their cells'
+// windows), so the block walks its ranges of sorted positions (at most 2 per window row) once
+// per pass, in chunks of 64 keys: it stages the chunk's tokens once and their K and V rows
+// of the G heads in shared memory, and every warp takes one (16-query tile, head) unit (W
+// units at a time) and computes the scores of those queries against the
 // chunk with mma.sync m16n8k16 (fp32 accumulation), masks per query the keys outside its own
 // cell's window (by column) and of its own camera (a warp skips a chunk without a candidate
 // for any of its rows), runs the online softmax in registers (exp2 domain) and
@@ -46,8 +46,8 @@ namespace {
 using namespace tile;
 
 // Fragment layouts and the building blocks: see cuda/tile.cuh.
-template <typename scalar_t, int C, int G>
-__global__ void __launch_bounds__(kTileThreads, kTileMinBlocks<C>)
+template <typename scalar_t, int C, int G, int W>
+__global__ void __launch_bounds__(W * kWarpSize, tile_min_blocks(C, W))
     attention_fwd_tiled_kernel(const scalar_t* __restrict__ q, const scalar_t* __restrict__ k,
                                const scalar_t* __restrict__ v,
                                const int64_t* __restrict__ cell,
@@ -86,7 +86,8 @@ __global__ void __launch_bounds__(kTileThreads, kTileMinBlocks<C>)
 
   if (b == n_strips) {  // tokens off the grid: out = 0, lse = -inf
     for (int hh = 0; hh < n_heads; ++hh) {
-      zero_off_grid<scalar_t, C>(offsets, order, g.n_cells, T, H, h0 + hh, out, nullptr, lse);
+      zero_off_grid<scalar_t, C, W * kWarpSize>(offsets, order, g.n_cells, T, H, h0 + hh, out,
+                                               nullptr, lse);
     }
     return;
   }
@@ -104,7 +105,7 @@ __global__ void __launch_bounds__(kTileThreads, kTileMinBlocks<C>)
   // Work units: (16-query tile, head) pairs (tile_units); every pass stages each chunk's keys
   // once for the block's G heads.
   const int64_t n_units = tile_units(qb, qe, n_heads);
-  for (int64_t u0 = 0; u0 < n_units; u0 += kTileWarps) {
+  for (int64_t u0 = 0; u0 < n_units; u0 += W) {
     const TileUnit u = tile_unit(u0, warp, n_units, n_heads, qb);
     const bool active = u.active;  // warp-uniform
     const int64_t h = h0 + u.hh;
@@ -129,15 +130,15 @@ __global__ void __launch_bounds__(kTileThreads, kTileMinBlocks<C>)
           stage_chunk_token_sorted(tid, k0, n_keys, sd, sBegin, sStart, w.a, g.n_theta, sTok,
                                    sImg, sCol);
         }
-        stage_chunk_rows_sorted<scalar_t, C, G>(k0, n_keys, sBegin, sStart, k, v, H, h0,
-                                                n_heads, sK, sV);
+        stage_chunk_rows_sorted<scalar_t, C, G, W * kWarpSize>(k0, n_keys, sBegin, sStart, k,
+                                                               v, H, h0, n_heads, sK, sV);
       } else {
         if (tid < kKeyChunk) {
           stage_chunk_token(tid, k0, n_keys, order, image_id, cell, sBegin, sStart, w.a,
                             g.n_theta, sTok, sImg, sCol);
         }
         __syncthreads();
-        stage_chunk_rows<scalar_t, C, G>(sTok, k, v, H, h0, n_heads, sK, sV);
+        stage_chunk_rows<scalar_t, C, G, W * kWarpSize>(sTok, k, v, H, h0, n_heads, sK, sV);
       }
       __syncthreads();
       if (!active) continue;
@@ -207,7 +208,7 @@ __global__ void __launch_bounds__(kTileThreads, kTileMinBlocks<C>)
   }
 }
 
-template <typename scalar_t, int C, int G>
+template <typename scalar_t, int C, int G, int W>
 void launch_fwd_tiled(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
                       const at::Tensor& cell, const at::Tensor& image_id,
                       const at::Tensor& order, const at::Tensor& offsets, const WindowGeom& g,
@@ -217,11 +218,11 @@ void launch_fwd_tiled(const at::Tensor& q, const at::Tensor& k, const at::Tensor
   const int64_t T = q.size(0), H = q.size(1);
   const dim3 grid(static_cast<unsigned>(layout.n_strips + 1),
                   static_cast<unsigned>((H + G - 1) / G));
-  const auto kernel = attention_fwd_tiled_kernel<scalar_t, C, G>;
+  const auto kernel = attention_fwd_tiled_kernel<scalar_t, C, G, W>;
   const size_t smem = tiled_smem_bytes<C>(G);
   static std::atomic<uint64_t> smem_opted{0};
   allow_dynamic_smem(kernel, smem, q.get_device(), smem_opted);
-  kernel<<<grid, kTileThreads, smem, at::cuda::getCurrentCUDAStream()>>>(
+  kernel<<<grid, W * kWarpSize, smem, at::cuda::getCurrentCUDAStream()>>>(
       q.data_ptr<scalar_t>(), k.data_ptr<scalar_t>(), v.data_ptr<scalar_t>(),
       cell.data_ptr<int64_t>(), image_id.data_ptr<int64_t>(), order.data_ptr<int64_t>(),
       offsets.data_ptr<int64_t>(), T, H, g, layout.strip, layout.strips_per_row,
@@ -320,8 +321,8 @@ std::tuple<at::Tensor, at::Tensor> attention_fwd_tiled(
     dispatch_tile_dim<kFwdMaxDim>(C, [&](auto cc) {
       constexpr int kC = decltype(cc)::value;
       const TiledLayout layout = tiled_layout(T, H, C, g);
-      dispatch_tile_heads(layout, [&](auto heads) {
-        launch_fwd_tiled<scalar_t, kC, decltype(heads)::value>(
+      dispatch_tile_layout(layout, [&](auto heads, auto warps) {
+        launch_fwd_tiled<scalar_t, kC, decltype(heads)::value, decltype(warps)::value>(
             qc, ks, vs, cells, img, ord, offs, g, layout, sd, exclude_same_image, scale, out,
             lse);
       });
@@ -355,7 +356,7 @@ std::vector<int64_t> tiled_layout_cuda(int64_t T, int64_t H, int64_t C, int64_t 
               ", n_h = ", n_h, ", window = ", window, ", n_frames = ", n_frames);
   const cuda::WindowGeom g{n_theta, n_h, (window - 1) / 2, n_frames * n_h * n_theta};
   const cuda::tile::TiledLayout l = cuda::tile::tiled_layout(T, H, C, g);
-  return {l.strip, l.heads, l.n_strips};
+  return {l.strip, l.heads, l.n_strips, l.warps};
 }
 
 }  // namespace crossdepth_ops
