@@ -7,7 +7,7 @@
 #   bash scripts/device_next.sh report   # ~10 min: the benchmark report on paper and 4x
 #   bash scripts/device_next.sh goals    # ~4 min: the report's goal rows only (ours, dense SDPA,
 #                                        #   exact Flex) on paper and 4x
-#   bash scripts/device_next.sh warps    # ~8 min: the CUDA tests (pending first) for 170 s, then
+#   bash scripts/device_next.sh warps    # ~8 min: the CUDA tests (pending first) for 150 s, then
 #                                        #   4x/1M timing with the eight-warp tiled variants
 # Each builds (sm_90); the test sizes run the CUDA tests with the sanitizers beside them, the
 # ones listed in scripts/gpu_tests_pending.txt (when it exists: never run on a GPU) first,
@@ -37,7 +37,7 @@ case $size in
         ;;
     warps)
         limit=480
-        export T_BUILD=150 T_TEST=170 T_SANITIZE=50 T_TIMING=90
+        export T_BUILD=150 T_TEST=150 T_SANITIZE=50 T_TIMING=100
         export CUDA_TIMING_CONFIGS=4x,1M CUDA_TIMING_VARIANTS=tiled_w8,tiled_w8_s2,tiled_w8_s4
         after=timing
         ;;
