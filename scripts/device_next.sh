@@ -7,13 +7,13 @@
 #   bash scripts/device_next.sh report   # ~10 min: the benchmark report on paper and 4x
 #   bash scripts/device_next.sh goals    # ~4 min: the report's goal rows only (ours, dense SDPA,
 #                                        #   exact Flex) on paper and 4x
-#   bash scripts/device_next.sh warps    # ~8 min: the CUDA tests (pending first) for 120 s, then
-#                                        #   4x/1M timing with the eight-warp tiled variants
+#   bash scripts/device_next.sh warps    # ~6 min: 4x/1M timing with the eight-warp tiled
+#                                        #   variants, then the CUDA tests (pending first) for 120 s
 # Each builds (sm_90); the test sizes run the CUDA tests with the sanitizers beside them, the
 # ones listed in scripts/gpu_tests_pending.txt (when it exists: never run on a GPU) first,
 # then the rest in file order; report and goals run the benchmark report. Files come back through scripts/device_call.sh ($OUT/all.tar.gz, summaries).
 # Pick the size from `status`'s budget_left_s: full (timeout_s 600) from 800 s, medium
-# (timeout_s 450) from 620 s, warps (timeout_s 450) from 640 s, short (timeout_s 300) from 460 s, tiny (timeout_s 230) from
+# (timeout_s 450) from 620 s, warps (timeout_s 400) from 560 s, short (timeout_s 300) from 460 s, tiny (timeout_s 230) from
 # 330 s (a start was refused at 305 s left), goals (timeout_s 260) from 400 s
 # (at 371 s left a failed H100 start cost 180 s and the H200 was then refused).
 set -uo pipefail
@@ -21,6 +21,7 @@ cd "$(dirname "$0")/.."
 size=${1:-short}
 pending=scripts/gpu_tests_pending.txt
 all_tests="tests/test_cuda_random.py tests/test_cuda_backend.py"
+first=build
 after=
 case $size in
     full)
@@ -36,10 +37,10 @@ case $size in
         after=timing
         ;;
     warps)
-        limit=420
-        export T_BUILD=150 T_TEST=120 T_SANITIZE=50 T_TIMING=100
+        limit=370
+        export T_BUILD=150 T_TEST=120 T_SANITIZE=50 T_TIMING=90
         export CUDA_TIMING_CONFIGS=4x,1M CUDA_TIMING_VARIANTS=tiled_w8,tiled_w8_s2,tiled_w8_s4
-        after=timing
+        first="build timing"
         ;;
     short)
         limit=260
@@ -89,5 +90,5 @@ ordered_tests() {
 TESTS=$(ordered_tests)
 # Build, the tests with the sanitizers beside them, then $after: scripts/device_patched.sh
 # (no patches), under device_call.sh (scratch $OUT, time limit).
-export TESTS PATCHES="" FIRST_STAGES="build" AFTER_STAGES="$after"
+export TESTS PATCHES="" FIRST_STAGES="$first" AFTER_STAGES="$after"
 exec bash scripts/device_call.sh "$limit" bash scripts/device_patched.sh
