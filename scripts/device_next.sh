@@ -28,14 +28,14 @@ after=
 case $size in
     full)
         limit=560
-        export T_BUILD=150 T_TEST=300 T_SANITIZE=60 T_TIMING=100
-        export CUDA_TIMING_VARIANTS=tiled_h1
+        export T_BUILD=150 T_TEST=280 T_SANITIZE=60 T_TIMING=120
+        export CUDA_TIMING_VARIANTS=tiled_w8,tiled_w8_s2,tiled_w8_s4
         after=timing
         ;;
     medium)
         limit=400
-        export T_BUILD=120 T_TEST=220 T_SANITIZE=50 T_TIMING=60
-        export CUDA_TIMING_CONFIGS=4x,1M CUDA_TIMING_VARIANTS=tiled_h1
+        export T_BUILD=150 T_TEST=190 T_SANITIZE=50 T_TIMING=60
+        export CUDA_TIMING_CONFIGS=4x,1M CUDA_TIMING_VARIANTS=tiled_w8,tiled_w8_s2,tiled_w8_s4
         after=timing
         ;;
     warps)
@@ -56,7 +56,7 @@ case $size in
         ;;
     tiny)
         limit=190
-        export T_BUILD=90 T_TEST=90 T_SANITIZE=40
+        export T_BUILD=100 T_TEST=80 T_SANITIZE=40
         ;;
     report)
         limit=560

@@ -674,20 +674,26 @@ inline TiledLayout tiled_layout(int64_t T, int64_t H, int64_t C, const WindowGeo
   return l;
 }
 
-// Calls fn(std::integral_constant<int, G>{}, std::integral_constant<int, W>{}) for the
-// layout's heads per block G and warps per block W.
+// Calls fn(std::integral_constant<int, G>) for the layout's heads per block G.
 template <typename Fn>
-void dispatch_tile_layout(const TiledLayout& layout, Fn&& fn) {
-  using std::integral_constant;
-  const auto with_heads = [&](auto warps) {
-    switch (layout.heads) {
-      case 4: return fn(integral_constant<int, 4>{}, warps);
-      case 2: return fn(integral_constant<int, 2>{}, warps);
-      default: return fn(integral_constant<int, 1>{}, warps);
-    }
-  };
-  if (layout.warps == 8) return with_heads(integral_constant<int, 8>{});
-  return with_heads(integral_constant<int, 4>{});
+void dispatch_tile_heads(const TiledLayout& layout, Fn&& fn) {
+  switch (layout.heads) {
+    case 4: return fn(std::integral_constant<int, 4>{});
+    case 2: return fn(std::integral_constant<int, 2>{});
+    default: return fn(std::integral_constant<int, 1>{});
+  }
+}
+
+// Calls fn(TypeTag<scalar_t>, std::integral_constant<int, C>, std::integral_constant<int, G>)
+// for dtype (float16 | bfloat16), the head dim C (dispatch_tile_dim<MaxC>) and the layout's
+// heads per block G: the dispatch of every tiled launch.
+template <int MaxC, typename Fn>
+void dispatch_tiled(at::ScalarType dtype, int64_t C, const TiledLayout& layout, Fn&& fn) {
+  dispatch_half_types(dtype, [&](auto tag) {
+    dispatch_tile_dim<MaxC>(C, [&](auto cc) {
+      dispatch_tile_heads(layout, [&](auto heads) { fn(tag, cc, heads); });
+    });
+  });
 }
 
 // Whether the tiled kernels run in sorted space (SortedSide): CROSSDEPTH_OPS_CUDA_TILED_SORTED

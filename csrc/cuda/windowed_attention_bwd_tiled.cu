@@ -20,9 +20,10 @@
 //                dK += dS' Q, dV += P' dO.
 // The candidate relation is symmetric (SPEC.md section 3), so the window of a key's cell holds
 // exactly the queries whose candidate it is, and the column test is the same in both passes
-// (0 <= x - i < len1, x the chunk token's strip column, i the row's strip cell). Every output row has one writer (the warp holding
-// it), no atomics, fixed chunk order: bit-identical run to run. P and dS are rounded to the
-// input dtype before their products, as flash attention does.
+// (0 <= x - i < len1, x the chunk token's strip column, i the row's strip cell). Every output
+// row has one writer (the warp holding it), no atomics, fixed chunk order: bit-identical run
+// to run. P and dS are rounded to the input dtype before their products, as flash attention
+// does. The kernel is in cuda/tiled_bwd.cuh (one translation unit per warps per block).
 //
 // windowed_attention_bwd picks it from tile::kTiledBwdMinWindowKeys (tile::use_tiled);
 // CROSSDEPTH_OPS_CUDA_BWD=warp|tiled forces one (see windowed_attention_bwd.cu).
@@ -37,196 +38,11 @@
 #include "cuda/attention.cuh"
 #include "cuda/common.cuh"
 #include "cuda/tile.cuh"
+#include "cuda/tiled_bwd.cuh"
 #include "ops.h"
 
 namespace crossdepth_ops {
 namespace cuda {
-namespace {
-
-using namespace tile;
-
-// KV = false: the dQ pass (x1 = q, x2 = dO for rows; y1 = k, y2 = v staged; row stats).
-// KV = true:  the dK/dV pass (x1 = k, x2 = v for rows; y1 = q, y2 = dO staged; column stats).
-template <typename scalar_t, int C, bool KV, int G, int W>
-__global__ void __launch_bounds__(W * kWarpSize)
-    attention_bwd_tiled_kernel(const scalar_t* __restrict__ x1, const scalar_t* __restrict__ x2,
-                               const scalar_t* __restrict__ y1, const scalar_t* __restrict__ y2,
-                               const float* __restrict__ lse, const float* __restrict__ delta,
-                               const int64_t* __restrict__ cell,
-                               const int64_t* __restrict__ image_id,
-                               const int64_t* __restrict__ order,
-                               const int64_t* __restrict__ offsets, int64_t T, int64_t H,
-                               WindowGeom g, int strip, int64_t strips_per_row,
-                               int64_t n_strips, SortedSide sd, bool exclude_same_image,
-                               float scale,
-                               scalar_t* __restrict__ g1, scalar_t* __restrict__ g2) {
-  static_assert(C % 16 == 0 && C <= kBwdMaxDim, "C must be a multiple of 16, at most 64");
-  constexpr int NT = C / 8;
-  constexpr int NS = kKeyChunk / 8;
-  constexpr float kLog2e = 1.4426950408889634f;
-  constexpr int kHeadTile = kKeyChunk * kLd<C>;  // elements of one head's staged chunk
-  const float scale_log2 = scale * kLog2e;
-
-  // sY1[G][kKeyChunk][kLd<C>], then sY2 likewise (dynamic: more than 48 KB for G = 4).
-  extern __shared__ __align__(16) unsigned char tiled_smem[];
-  scalar_t* const sY1 = reinterpret_cast<scalar_t*>(tiled_smem);
-  scalar_t* const sY2 = sY1 + G * kHeadTile;
-  __shared__ int64_t sTok[kKeyChunk];
-  __shared__ int64_t sImg[kKeyChunk];
-  __shared__ int sCol[kKeyChunk];
-  __shared__ float sLse[G][kKeyChunk];  // KV: lse of the chunk's queries, in the exp2 domain
-  __shared__ float sD[G][kKeyChunk];    // KV: D of the chunk's queries
-  __shared__ int64_t sBegin[kMaxRanges];
-  __shared__ int64_t sStart[kMaxRanges + 1];
-  __shared__ int sRanges;
-
-  const int64_t b = blockIdx.x;
-  const int64_t h0 = static_cast<int64_t>(blockIdx.y) * G;  // the block's first head
-  const int n_heads = static_cast<int>(H - h0 < G ? H - h0 : G);
-  const int tid = threadIdx.x;
-  const int warp = tid / kWarpSize;
-  const int lane = tid % kWarpSize;
-  const int gid = lane >> 2;
-  const int tig = lane & 3;
-
-  if (b == n_strips) {  // tokens off the grid: zero gradients
-    for (int hh = 0; hh < n_heads; ++hh) {
-      zero_off_grid<scalar_t, C, W * kWarpSize>(offsets, order, g.n_cells, T, H, h0 + hh, g1,
-                                               g2, nullptr);
-    }
-    return;
-  }
-  const Strip st = strip_of(b, strip, strips_per_row, g);
-  const int64_t qb = offsets[st.c0];
-  const int64_t qe = offsets[st.c0 + st.n];
-  if (qb == qe) return;  // block-uniform: an empty strip
-  const WindowRows w = strip_rows(st, g);
-  const int len1 = cell_window_len(g);
-  if (tid == 0) window_ranges(w, offsets, sBegin, sStart, &sRanges);
-  __syncthreads();
-  const int64_t n_cols = sStart[sRanges];
-
-  // Work units: (16-row tile, head) pairs (tile_units), one per warp per pass.
-  const int64_t n_units = tile_units(qb, qe, n_heads);
-  for (int64_t u0 = 0; u0 < n_units; u0 += W) {
-    const TileUnit u = tile_unit(u0, warp, n_units, n_heads, qb);
-    const bool active = u.active;  // warp-uniform
-    const int hh = u.hh;
-    const int64_t h = h0 + hh;
-    const scalar_t* const sY1h = sY1 + hh * kHeadTile;
-    const scalar_t* const sY2h = sY2 + hh * kHeadTile;
-    RowTokens rt = row_tokens(u.w0, qe, active, gid, order, image_id, cell, st.c0);
-    float rlse[2] = {0.0f, 0.0f}, rd[2] = {0.0f, 0.0f};
-    if (!KV) {
-#pragma unroll
-      for (int r = 0; r < 2; ++r) {
-        if (rt.ok[r]) {
-          rlse[r] = lse[rt.tok[r] * H + h] * kLog2e;
-          rd[r] = delta[rt.tok[r] * H + h];
-        }
-      }
-    }
-    uint32_t a1[C / 16][4], a2[C / 16][4];
-    load_a<scalar_t, C>(x1, rt, H, h, tig, a1);
-    load_a<scalar_t, C>(x2, rt, H, h, tig, a2);
-    float acc1[NT][4], acc2[NT][4];
-#pragma unroll
-    for (int nt = 0; nt < NT; ++nt) {
-#pragma unroll
-      for (int e = 0; e < 4; ++e) acc1[nt][e] = acc2[nt][e] = 0.0f;
-    }
-
-    for (int64_t k0 = 0; k0 < n_cols; k0 += kKeyChunk) {
-      __syncthreads();
-      const bool sorted = sd.img != nullptr;  // block-uniform
-      if (tid < kKeyChunk) {
-        // s: the chunk token's index (token space) or sorted position (sorted space), and
-        // lse / D indexed by it
-        const int64_t s =
-            sorted ? stage_chunk_token_sorted(tid, k0, n_cols, sd, sBegin, sStart, w.a,
-                                              g.n_theta, sTok, sImg, sCol)
-                   : stage_chunk_token(tid, k0, n_cols, order, image_id, cell, sBegin, sStart,
-                                       w.a, g.n_theta, sTok, sImg, sCol);
-        if (KV) {
-          const float* const lse_c = sorted ? sd.lse : lse;
-          const float* const delta_c = sorted ? sd.delta : delta;
-          for (int j = 0; j < n_heads; ++j) {
-            // a finite lse wherever a pair is unmasked (symmetry); 0 keeps masked lanes finite
-            const float l = s >= 0 ? lse_c[s * H + h0 + j] : 0.0f;
-            sLse[j][tid] = l == -std::numeric_limits<float>::infinity() ? 0.0f : l * kLog2e;
-            sD[j][tid] = s >= 0 ? delta_c[s * H + h0 + j] : 0.0f;
-          }
-        }
-      }
-      if (sorted) {  // y1, y2 gathered: the rows need no staged token
-        stage_chunk_rows_sorted<scalar_t, C, G, W * kWarpSize>(k0, n_cols, sBegin, sStart, y1,
-                                                               y2, H, h0, n_heads, sY1, sY2);
-      } else {
-        __syncthreads();
-        stage_chunk_rows<scalar_t, C, G, W * kWarpSize>(sTok, y1, y2, H, h0, n_heads, sY1,
-                                                        sY2);
-      }
-      __syncthreads();
-      if (!active) continue;
-      const uint32_t okbits = chunk_mask(rt, sCol, sImg, len1, exclude_same_image, tig);
-      if (!__any_sync(0xffffffffu, okbits != 0u)) continue;  // no pair in these 16 rows
-
-      float sc[NS][4], dp[NS][4];
-      mma_rows_t<scalar_t, C>(a1, sY1h, gid, tig, sc);
-      mma_rows_t<scalar_t, C>(a2, sY2h, gid, tig, dp);
-      // P and dS (sc becomes P, dp becomes dS); masked pairs give exactly 0.
-#pragma unroll
-      for (int nt = 0; nt < NS; ++nt) {
-#pragma unroll
-        for (int e = 0; e < 4; ++e) {
-          const int r = e >> 1;
-          const int key = nt * 8 + 2 * tig + (e & 1);
-          const bool ok = (okbits >> (nt * 4 + e)) & 1u;
-          const float l2 = KV ? sLse[hh][key] : rlse[r];
-          const float d = KV ? sD[hh][key] : rd[r];
-          const float p = ok ? exp2f(sc[nt][e] * scale_log2 - l2) : 0.0f;
-          sc[nt][e] = p;
-          dp[nt][e] = p * (dp[nt][e] - d);
-        }
-      }
-      // acc1 += dS Y1 (dQ += dS K, or dK += dS' Q); KV: acc2 += P Y2 (dV += P' dO).
-      mma_p_rows<scalar_t, C>(dp, sY1h, gid, tig, acc1);
-      if (KV) mma_p_rows<scalar_t, C>(sc, sY2h, gid, tig, acc2);
-    }
-    if (!active) continue;
-    reload_row_tokens(rt, u.w0, gid, order);
-    const float scaled[2] = {scale, scale}, ones[2] = {1.0f, 1.0f};
-    store_rows<scalar_t, C>(g1, rt, H, h, tig, acc1, scaled);
-    if (KV) store_rows<scalar_t, C>(g2, rt, H, h, tig, acc2, ones);
-  }
-}
-
-template <typename scalar_t, int C, bool KV, int G, int W>
-void launch_pass(const at::Tensor& x1, const at::Tensor& x2, const at::Tensor& y1,
-                 const at::Tensor& y2, const at::Tensor& lse, const at::Tensor& delta,
-                 const at::Tensor& cell, const at::Tensor& image_id, const at::Tensor& order,
-                 const at::Tensor& offsets, const WindowGeom& g, const TiledLayout& layout,
-                 const SortedSide& sd, bool exclude_same_image, double scale, at::Tensor& g1,
-                 at::Tensor* g2) {
-  const int64_t T = x1.size(0), H = x1.size(1);
-  const dim3 grid(static_cast<unsigned>(layout.n_strips + 1),
-                  static_cast<unsigned>((H + G - 1) / G));
-  const auto kernel = attention_bwd_tiled_kernel<scalar_t, C, KV, G, W>;
-  const size_t smem = tiled_smem_bytes<C>(G);
-  static std::atomic<uint64_t> smem_opted{0};
-  allow_dynamic_smem(kernel, smem, x1.get_device(), smem_opted);
-  kernel<<<grid, W * kWarpSize, smem, at::cuda::getCurrentCUDAStream()>>>(
-          x1.data_ptr<scalar_t>(), x2.data_ptr<scalar_t>(), y1.data_ptr<scalar_t>(),
-          y2.data_ptr<scalar_t>(), lse.data_ptr<float>(), delta.data_ptr<float>(),
-          cell.data_ptr<int64_t>(), image_id.data_ptr<int64_t>(), order.data_ptr<int64_t>(),
-          offsets.data_ptr<int64_t>(), T, H, g, layout.strip, layout.strips_per_row,
-          layout.n_strips, sd, exclude_same_image, static_cast<float>(scale), g1.data_ptr<scalar_t>(),
-          g2 != nullptr ? g2->data_ptr<scalar_t>() : nullptr);
-  C10_CUDA_KERNEL_LAUNCH_CHECK();
-}
-
-}  // namespace
-
 namespace tile {
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> attention_bwd_tiled(
@@ -263,33 +79,24 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> attention_bwd_tiled(
     sd_q = SortedSide{img_s.data_ptr<int64_t>(), col_s.data_ptr<int>(), nullptr, nullptr};
     sd_kv = SortedSide{sd_q.img, sd_q.col, lse_s.data_ptr<float>(), delta_s.data_ptr<float>()};
   }
-  dispatch_half_types(q.scalar_type(), [&](auto tag) {
-    using scalar_t = typename decltype(tag)::type;
-    dispatch_tile_dim<kBwdMaxDim>(q.size(2), [&](auto cc) {
-      constexpr int C = decltype(cc)::value;
-      const TiledLayout layout = tiled_layout(q.size(0), q.size(1), C, g);
-      dispatch_tile_layout(layout, [&](auto heads, auto warps) {
-        constexpr int G = decltype(heads)::value;
-        constexpr int W = decltype(warps)::value;
-        if (sorted) {
-          sorted_gather(kc, vc, ord, img, cells, g.n_theta, none, none, ys1, ys2, img_s, col_s,
-                        none, none);
-        }
-        launch_pass<scalar_t, C, false, G, W>(qc, go, sorted ? ys1 : kc, sorted ? ys2 : vc, lc,
-                                           delta, cells, img, ord, offs, g, layout, sd_q,
-                                           exclude_same_image, scale, dq, nullptr);
-        if (sorted) {
-          sorted_gather(qc, go, ord, img, cells, g.n_theta, lc, delta, ys1, ys2, none, none,
-                        lse_s, delta_s);
-        }
-        launch_pass<scalar_t, C, true, G, W>(kc, vc, sorted ? ys1 : qc, sorted ? ys2 : go, lc,
-                                          delta, cells, img, ord, offs, g, layout, sd_kv,
-                                          exclude_same_image, scale, dk, &dv);
-      });
-    });
-  });
+  const TiledLayout layout = tiled_layout(q.size(0), q.size(1), q.size(2), g);
+  const auto pass = layout.warps == 8 ? launch_bwd_tiled_pass_w8 : launch_bwd_tiled_pass_w4;
+  if (sorted) {
+    sorted_gather(kc, vc, ord, img, cells, g.n_theta, none, none, ys1, ys2, img_s, col_s, none,
+                  none);
+  }
+  pass(BwdPassArgs{qc, go, sorted ? ys1 : kc, sorted ? ys2 : vc, lc, delta, cells, img, ord,
+                   offs, g, layout, sd_q, exclude_same_image, scale, dq, nullptr, false});
+  if (sorted) {
+    sorted_gather(qc, go, ord, img, cells, g.n_theta, lc, delta, ys1, ys2, none, none, lse_s,
+                  delta_s);
+  }
+  pass(BwdPassArgs{kc, vc, sorted ? ys1 : qc, sorted ? ys2 : go, lc, delta, cells, img, ord,
+                   offs, g, layout, sd_kv, exclude_same_image, scale, dk, &dv, true});
   return {dq, dk, dv};
 }
+
+void launch_bwd_tiled_pass_w4(const BwdPassArgs& a) { launch_bwd_tiled_pass_for<4>(a); }
 
 }  // namespace tile
 }  // namespace cuda
