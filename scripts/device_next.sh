@@ -10,12 +10,13 @@
 #   bash scripts/device_next.sh warps    # ~6 min: 4x/1M timing with the eight-warp tiled
 #                                        #   variants, then the CUDA tests (pending first) for 120 s
 #   bash scripts/device_next.sh warps-short  # ~5 min: as warps, tests for 60 s, memcheck only
+#   bash scripts/device_next.sh warps-tiny   # under 3 min: 4x timing with tiled_w8, 35 s of tests
 # Each builds (sm_90); the test sizes run the CUDA tests with the sanitizers beside them, the
 # ones listed in scripts/gpu_tests_pending.txt (when it exists: never run on a GPU) first,
 # then the rest in file order; report and goals run the benchmark report. Files come back through scripts/device_call.sh ($OUT/all.tar.gz, summaries).
 # Pick the size from `status`'s budget_left_s: full (timeout_s 600) from 800 s, medium
 # (timeout_s 450) from 620 s, warps (timeout_s 400) from 560 s, warps-short (timeout_s 320)
-# from 440 s, short (timeout_s 300) from 460 s, tiny (timeout_s 230) from
+# from 440 s, warps-tiny (timeout_s 170) when a start is still allowed, short (timeout_s 300) from 460 s, tiny (timeout_s 230) from
 # 330 s (a start was refused at 305 s left), goals (timeout_s 260) from 400 s
 # (at 371 s left a failed H100 start cost 180 s and the H200 was then refused).
 set -uo pipefail
@@ -50,6 +51,12 @@ case $size in
         export CUDA_TIMING_CONFIGS=4x,1M CUDA_TIMING_VARIANTS=tiled_w8,tiled_w8_s2,tiled_w8_s4
         first="build timing"
         ;;
+    warps-tiny)
+        limit=160
+        export T_BUILD=90 T_TEST=35 T_SANITIZE=30 SAN_TOOLS=memcheck T_TIMING=35
+        export CUDA_TIMING_CONFIGS=4x CUDA_TIMING_VARIANTS=tiled_w8
+        first="build timing"
+        ;;
     short)
         limit=260
         export T_BUILD=110 T_TEST=140 T_SANITIZE=50
@@ -70,7 +77,7 @@ case $size in
         after=bench
         ;;
     *)
-        echo "usage: device_next.sh full|medium|warps|warps-short|short|tiny|report|goals"; exit 2 ;;
+        echo "usage: device_next.sh full|medium|warps|warps-short|warps-tiny|short|tiny|report|goals"; exit 2 ;;
 esac
 if [ "$after" = bench ]; then  # the report sizes: build, then the report, no tests
     exec bash scripts/device_call.sh "$limit" bash scripts/device_run.sh build bench
