@@ -83,27 +83,23 @@ if [ "$after" = bench ]; then  # the report sizes: build, then the report, no te
     exec bash scripts/device_call.sh "$limit" bash scripts/device_run.sh build bench
 fi
 
-# Every test id of $all_tests (collected without the extension: the ids do not depend on it),
-# the pending ones first; the plain paths when collecting fails.
-ordered_tests() {
-    local ids
-    ids=$(${PY:-python3} -m pytest --co -q -p no:cacheprovider $all_tests 2> /dev/null |
-        grep '::')
-    if [ -z "$ids" ]; then
-        echo "$all_tests"
-        return
-    fi
-    if [ -f "$pending" ]; then
-        local want
-        want=$(grep -v '^#' "$pending")
-        { grep -xF -f <(echo "$want") <<< "$ids"; grep -vxF -f <(echo "$want") <<< "$ids"; } |
-            tr '\n' ' '
-    else
-        tr '\n' ' ' <<< "$ids"
-    fi
-}
-TESTS=$(ordered_tests)
+# Every test id of $all_tests (collected without the extension: the ids do not depend on it):
+# TESTS_FIRST the pending ones, TESTS the others (device_run.sh runs TESTS_FIRST in a pytest
+# of its own first: within one run pytest groups the tests by the rig fixture's parameter, so
+# pending ids given first on the command line would still run in rig order); TESTS the plain
+# paths when collecting fails.
+ids=$(${PY:-python3} -m pytest --co -q -p no:cacheprovider $all_tests 2> /dev/null | grep '::')
+TESTS_FIRST=
+if [ -z "$ids" ]; then
+    TESTS=$all_tests
+elif [ -f "$pending" ]; then
+    want=$(grep -v '^#' "$pending")
+    TESTS_FIRST=$(grep -xF -f <(echo "$want") <<< "$ids" | tr '\n' ' ')
+    TESTS=$(grep -vxF -f <(echo "$want") <<< "$ids" | tr '\n' ' ')
+else
+    TESTS=$(tr '\n' ' ' <<< "$ids")
+fi
 # Build, the tests with the sanitizers beside them, then $after: scripts/device_patched.sh
 # (no patches), under device_call.sh (scratch $OUT, time limit).
-export TESTS PATCHES="" FIRST_STAGES="$first" AFTER_STAGES="$after"
+export TESTS TESTS_FIRST PATCHES="" FIRST_STAGES="$first" AFTER_STAGES="$after"
 exec bash scripts/device_call.sh "$limit" bash scripts/device_patched.sh

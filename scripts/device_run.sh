@@ -6,6 +6,7 @@
 #   ncu on the attention kernels, NCU_KERNELS a regex of kernel names; public = where the
 #   public API's time goes, scripts/profile_public.py on PUBLIC_CONFIG, default paper)
 #   TESTS  the test paths to run on the GPU (default tests/test_cuda_backend.py tests/test_cuda_random.py)
+#   TESTS_FIRST  test ids run before TESTS, in a pytest run of their own (the pending ones)
 #   BENCH_ARGS  extra arguments of benchmarks.report (e.g. --configs paper,4x)
 #   BENCH2_ARGS  arguments of a second report run after the first (into $OUT/run/report2)
 #   SAN_TOOLS  compute-sanitizer tools (default: memcheck racecheck)
@@ -41,11 +42,23 @@ fi
 if has test; then
     ptimeout=""
     $PY -c "import pytest_timeout" 2>/dev/null && ptimeout="--timeout=120"
-    # shellcheck disable=SC2086
-    timeout "${T_TEST:-400}" $PY -m pytest -v --tb=short -p no:cacheprovider ${TESTS:-tests/test_cuda_backend.py tests/test_cuda_random.py} $ptimeout \
-        --junitxml="$LOG/tests.xml" > "$LOG/tests.log" 2>&1
-    summary "tests rc=$? $(tail -1 "$LOG/tests.log")"
-    grep -E "(FAILED|ERROR)" "$LOG/tests.log" | grep -v "^FAILED\|^ERROR" | head -30
+    t_end=$(( $(date +%s) + ${T_TEST:-400} ))
+    if [ -n "${TESTS_FIRST:-}" ]; then  # the pending tests, in a run of their own
+        # shellcheck disable=SC2086
+        timeout "${T_TEST:-400}" $PY -m pytest -v --tb=short -p no:cacheprovider $TESTS_FIRST $ptimeout \
+            --junitxml="$LOG/tests_first.xml" > "$LOG/tests_first.log" 2>&1
+        summary "tests (pending) rc=$? $(tail -1 "$LOG/tests_first.log")"
+        grep -E "(FAILED|ERROR)" "$LOG/tests_first.log" | grep -v "^FAILED\|^ERROR" | head -30
+        pack
+    fi
+    left=$(( t_end - $(date +%s) ))
+    if [ "$left" -gt 0 ] && { [ -z "${TESTS_FIRST:-}" ] || [ -n "${TESTS// /}" ]; }; then
+        # shellcheck disable=SC2086
+        timeout "$left" $PY -m pytest -v --tb=short -p no:cacheprovider ${TESTS:-tests/test_cuda_backend.py tests/test_cuda_random.py} $ptimeout \
+            --junitxml="$LOG/tests.xml" > "$LOG/tests.log" 2>&1
+        summary "tests rc=$? $(tail -1 "$LOG/tests.log")"
+        grep -E "(FAILED|ERROR)" "$LOG/tests.log" | grep -v "^FAILED\|^ERROR" | head -30
+    fi
     pack
 fi
 if has sanitize && [ -f scripts/sanitize.py ]; then
