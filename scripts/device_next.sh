@@ -13,12 +13,14 @@
 #   bash scripts/device_next.sh warps-tiny   # under 3 min: 4x timing with tiled_w8, 35 s of tests
 # Each builds (sm_90); the test sizes run the CUDA tests with the sanitizers beside them, the
 # ones listed in scripts/gpu_tests_pending.txt (when it exists: never run on a GPU) first,
-# then the rest in file order; report and goals run the benchmark report. Files come back through scripts/device_call.sh ($OUT/all.tar.gz, summaries).
+# then the rest in file order; report and goals run the benchmark report. Files come back
+# through scripts/device_call.sh ($OUT/all.tar.gz, summaries).
 # Pick the size from `status`'s budget_left_s: full (timeout_s 600) from 800 s, medium
-# (timeout_s 450) from 620 s, warps (timeout_s 400) from 560 s, warps-short (timeout_s 320)
-# from 440 s, warps-tiny (timeout_s 170) when a start is still allowed, short (timeout_s 300) from 460 s, tiny (timeout_s 230) from
-# 330 s (a start was refused at 305 s left), goals (timeout_s 260) from 400 s
-# (at 371 s left a failed H100 start cost 180 s and the H200 was then refused).
+# (timeout_s 450) from 620 s, warps (timeout_s 400) from 560 s, short (timeout_s 300) from
+# 460 s, warps-short (timeout_s 320) from 440 s, goals (timeout_s 260) from 400 s (at 371 s
+# left a failed H100 start cost 180 s and the H200 was then refused), tiny (timeout_s 230)
+# from 330 s (a start was refused at 305 s left), warps-tiny (timeout_s 170) while `status`
+# still says can_start_another (it ran at 269 s left).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 size=${1:-short}
@@ -26,29 +28,30 @@ pending=scripts/gpu_tests_pending.txt
 all_tests="tests/test_cuda_random.py tests/test_cuda_backend.py"
 first=build
 after=
+w8=tiled_w8,tiled_w8_s2,tiled_w8_s4  # cuda_timing.py's eight-warp variants
 case $size in
     full)
         limit=560
         export T_BUILD=150 T_TEST=280 T_SANITIZE=60 T_TIMING=120
-        export CUDA_TIMING_VARIANTS=tiled_w8,tiled_w8_s2,tiled_w8_s4
+        export CUDA_TIMING_VARIANTS=$w8
         after=timing
         ;;
     medium)
         limit=400
         export T_BUILD=150 T_TEST=190 T_SANITIZE=50 T_TIMING=60
-        export CUDA_TIMING_CONFIGS=4x,1M CUDA_TIMING_VARIANTS=tiled_w8,tiled_w8_s2,tiled_w8_s4
+        export CUDA_TIMING_CONFIGS=4x,1M CUDA_TIMING_VARIANTS=$w8
         after=timing
         ;;
     warps)
         limit=370
         export T_BUILD=150 T_TEST=120 T_SANITIZE=50 T_TIMING=90
-        export CUDA_TIMING_CONFIGS=4x,1M CUDA_TIMING_VARIANTS=tiled_w8,tiled_w8_s2,tiled_w8_s4
+        export CUDA_TIMING_CONFIGS=4x,1M CUDA_TIMING_VARIANTS=$w8
         first="build timing"
         ;;
     warps-short)
         limit=300
         export T_BUILD=150 T_TEST=60 T_SANITIZE=60 SAN_TOOLS=memcheck T_TIMING=90
-        export CUDA_TIMING_CONFIGS=4x,1M CUDA_TIMING_VARIANTS=tiled_w8,tiled_w8_s2,tiled_w8_s4
+        export CUDA_TIMING_CONFIGS=4x,1M CUDA_TIMING_VARIANTS=$w8
         first="build timing"
         ;;
     warps-tiny)

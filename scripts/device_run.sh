@@ -39,25 +39,29 @@ if has build; then
         summary "build FAILED"; tail -40 "$LOG/build.log"
     fi
 fi
-if has test; then
-    ptimeout=""
+# One pytest run over the ids $3 with a time limit of $2 s into $LOG/$1.log and $LOG/$1.xml,
+# its last line into the summary and its failures on stdout.
+run_tests() {
+    local name=$1 limit=$2 ids=$3 ptimeout=""
     $PY -c "import pytest_timeout" 2>/dev/null && ptimeout="--timeout=120"
+    # shellcheck disable=SC2086
+    timeout "$limit" $PY -m pytest -v --tb=short -p no:cacheprovider $ids $ptimeout \
+        --junitxml="$LOG/$name.xml" > "$LOG/$name.log" 2>&1
+    summary "$name rc=$? $(tail -1 "$LOG/$name.log")"
+    grep -E "(FAILED|ERROR)" "$LOG/$name.log" | grep -v "^FAILED\|^ERROR" | head -30
+}
+if has test; then
     t_end=$(( $(date +%s) + ${T_TEST:-400} ))
     if [ -n "${TESTS_FIRST:-}" ]; then  # the pending tests, in a run of their own
-        # shellcheck disable=SC2086
-        timeout "${T_TEST:-400}" $PY -m pytest -v --tb=short -p no:cacheprovider $TESTS_FIRST $ptimeout \
-            --junitxml="$LOG/tests_first.xml" > "$LOG/tests_first.log" 2>&1
-        summary "tests (pending) rc=$? $(tail -1 "$LOG/tests_first.log")"
-        grep -E "(FAILED|ERROR)" "$LOG/tests_first.log" | grep -v "^FAILED\|^ERROR" | head -30
+        run_tests tests_first "${T_TEST:-400}" "$TESTS_FIRST"
         pack
     fi
     left=$(( t_end - $(date +%s) ))
-    if [ "$left" -gt 0 ] && { [ -z "${TESTS_FIRST:-}" ] || [ -n "${TESTS// /}" ]; }; then
-        # shellcheck disable=SC2086
-        timeout "$left" $PY -m pytest -v --tb=short -p no:cacheprovider ${TESTS:-tests/test_cuda_backend.py tests/test_cuda_random.py} $ptimeout \
-            --junitxml="$LOG/tests.xml" > "$LOG/tests.log" 2>&1
-        summary "tests rc=$? $(tail -1 "$LOG/tests.log")"
-        grep -E "(FAILED|ERROR)" "$LOG/tests.log" | grep -v "^FAILED\|^ERROR" | head -30
+    rest=${TESTS:-tests/test_cuda_backend.py tests/test_cuda_random.py}
+    # with TESTS_FIRST, an empty TESTS means every test was pending
+    if [ -n "${TESTS_FIRST:-}" ] && [ -z "${TESTS:-}" ]; then rest=; fi
+    if [ "$left" -gt 0 ] && [ -n "${rest// /}" ]; then
+        run_tests tests "$left" "$rest"
     fi
     pack
 fi

@@ -333,19 +333,25 @@ def test_attention_matches_reference_fp(rig_grid, dtype):
     assert rel_err(got[1].cpu()[finite], ref[1][finite]) <= tol
 
 
-@pytest.mark.parametrize("dtype", LOW)
-def test_attention_low_precision_within_twice_torch_eager(rig_grid, dtype):
-    q, k, v = _qkv(rig_grid.n_tokens, 8, 48, dtype, 2)
+def _assert_public_within_twice_eager(grid: CylinderGrid, dtype: torch.dtype) -> None:
+    """out, dq, dk, dv of the public cuda op (8 heads, C = 48, in `dtype`) within 2e-2 of the
+    float64 reference and within twice the error of torch's own eager attention."""
+    q, k, v = _qkv(grid.n_tokens, 8, 48, dtype, 2)
     go = torch.randn_like(q)
-    got = _fwd_bwd(q, k, v, rig_grid, go, "cuda")
-    ref = _reference_fwd_bwd(q, k, v, rig_grid, go)
-    eager = _eager_lowp(q, k, v, rig_grid, go)
+    got = _fwd_bwd(q, k, v, grid, go, "cuda")
+    ref = _reference_fwd_bwd(q, k, v, grid, go)
+    eager = _eager_lowp(q, k, v, grid, go)
     assert got[0].dtype == dtype and got[2].dtype == dtype
     for name, g, e, r in zip(
         ("out", "dq", "dk", "dv"), (got[0], *got[2:]), eager, (ref[0], *ref[2:]), strict=True
     ):
         err, base = rel_err(g, r), rel_err(e, r)
         assert err <= 2e-2 and err <= 2 * base, f"{name}: {err:.2e} vs eager {base:.2e}"
+
+
+@pytest.mark.parametrize("dtype", LOW)
+def test_attention_low_precision_within_twice_torch_eager(rig_grid, dtype):
+    _assert_public_within_twice_eager(rig_grid, dtype)
 
 
 @pytest.mark.parametrize("lanes", ["auto", "narrow"])
@@ -1006,16 +1012,7 @@ def test_tiled_eight_warps_match_reference_on_rigs(monkeypatch, rig_grid, dtype)
         monkeypatch.setenv(f"CROSSDEPTH_OPS_CUDA_{name}", val)
     for name in ("TILED_STRIP", "TILED_HEADS", "TILED_SORTED"):
         monkeypatch.delenv(f"CROSSDEPTH_OPS_CUDA_{name}", raising=False)
-    q, k, v = _qkv(rig_grid.n_tokens, 8, 48, dtype, 2)
-    go = torch.randn_like(q)
-    got = _fwd_bwd(q, k, v, rig_grid, go, "cuda")
-    ref = _reference_fwd_bwd(q, k, v, rig_grid, go)
-    eager = _eager_lowp(q, k, v, rig_grid, go)
-    for name, g, e, r in zip(
-        ("out", "dq", "dk", "dv"), (got[0], *got[2:]), eager, (ref[0], *ref[2:]), strict=True
-    ):
-        err, base = rel_err(g, r), rel_err(e, r)
-        assert err <= 2e-2 and err <= 2 * base, f"{name}: {err:.2e} vs eager {base:.2e}"
+    _assert_public_within_twice_eager(rig_grid, dtype)
 
 
 def _layout_op():

@@ -25,10 +25,8 @@ namespace cuda {
 namespace tile {
 
 // Warps per block W of the tiled kernels: 4 by default, 8 on request (tiled_warps). The
-// kernels and the block-wide helpers below take W (or its thread count) as a template
-// argument; kTileWarps is the default.
+// kernels take W, the block-wide helpers below its thread count, as a template argument.
 constexpr int kTileWarps = 4;
-constexpr int kTileThreads = kTileWarps * kWarpSize;
 // Blocks per SM the tiled forward's registers are budgeted for: 4 (up to 128 registers) for
 // C <= 48, 3 (up to 170) for C <= 96, 2 above. At C = 48, 128 registers spill 8-12 bytes in
 // the key loop, but a budget of 3 blocks (156-160 registers, no spill) ran the 1M forward
@@ -167,7 +165,7 @@ constexpr int kLd = C + 8;
 // The block past the last strip (blockIdx.x == n_strips) zeroes, for head h, the rows
 // (s * H + h) * C of a (and of b when not null) of the tokens sorted past offsets[n_cells],
 // and sets lse[s * H + h] = -inf when lse is not null.
-template <typename scalar_t, int C, int kThreads = kTileThreads>
+template <typename scalar_t, int C, int kThreads>
 __device__ __forceinline__ void zero_off_grid(const int64_t* __restrict__ offsets,
                                               const int64_t* __restrict__ order, int64_t n_cells,
                                               int64_t T, int64_t H, int64_t h, scalar_t* a,
@@ -345,7 +343,7 @@ __device__ __forceinline__ int64_t stage_chunk_token_sorted(int tid, int64_t k0,
 // The whole block, sorted space: stage_chunk_rows from the gathered ys1, ys2 at the sorted
 // positions of window keys k0 .. k0 + 63, each thread finding its keys' positions itself
 // (no staged token needed first).
-template <typename scalar_t, int C, int G, int kThreads = kTileThreads>
+template <typename scalar_t, int C, int G, int kThreads>
 __device__ __forceinline__ void stage_chunk_rows_sorted(int64_t k0, int64_t n_keys,
                                                         const int64_t* begin,
                                                         const int64_t* start,
@@ -377,7 +375,7 @@ __device__ __forceinline__ void stage_chunk_rows_sorted(int64_t k0, int64_t n_ke
 // and y2 of the chunk's tokens sTok into sY1 and sY2, head-major ([G][kKeyChunk][kLd<C>]), as
 // 16-byte vectors; zeros past the window. One key's heads are adjacent in memory, so a key's
 // G * C elements load as one contiguous run.
-template <typename scalar_t, int C, int G, int kThreads = kTileThreads>
+template <typename scalar_t, int C, int G, int kThreads>
 __device__ __forceinline__ void stage_chunk_rows(const int64_t* sTok,
                                                  const scalar_t* __restrict__ y1,
                                                  const scalar_t* __restrict__ y2, int64_t H,

@@ -209,26 +209,21 @@ __global__ void __launch_bounds__(W * kWarpSize)
 }
 
 template <typename scalar_t, int C, bool KV, int G, int W>
-void launch_pass(const at::Tensor& x1, const at::Tensor& x2, const at::Tensor& y1,
-                 const at::Tensor& y2, const at::Tensor& lse, const at::Tensor& delta,
-                 const at::Tensor& cell, const at::Tensor& image_id, const at::Tensor& order,
-                 const at::Tensor& offsets, const WindowGeom& g, const TiledLayout& layout,
-                 const SortedSide& sd, bool exclude_same_image, double scale, at::Tensor& g1,
-                 at::Tensor* g2) {
-  const int64_t T = x1.size(0), H = x1.size(1);
-  const dim3 grid(static_cast<unsigned>(layout.n_strips + 1),
+void launch_pass(const BwdPassArgs& a) {
+  const int64_t T = a.x1.size(0), H = a.x1.size(1);
+  const dim3 grid(static_cast<unsigned>(a.layout.n_strips + 1),
                   static_cast<unsigned>((H + G - 1) / G));
   const auto kernel = attention_bwd_tiled_kernel<scalar_t, C, KV, G, W>;
   const size_t smem = tiled_smem_bytes<C>(G);
   static std::atomic<uint64_t> smem_opted{0};
-  allow_dynamic_smem(kernel, smem, x1.get_device(), smem_opted);
+  allow_dynamic_smem(kernel, smem, a.x1.get_device(), smem_opted);
   kernel<<<grid, W * kWarpSize, smem, at::cuda::getCurrentCUDAStream()>>>(
-          x1.data_ptr<scalar_t>(), x2.data_ptr<scalar_t>(), y1.data_ptr<scalar_t>(),
-          y2.data_ptr<scalar_t>(), lse.data_ptr<float>(), delta.data_ptr<float>(),
-          cell.data_ptr<int64_t>(), image_id.data_ptr<int64_t>(), order.data_ptr<int64_t>(),
-          offsets.data_ptr<int64_t>(), T, H, g, layout.strip, layout.strips_per_row,
-          layout.n_strips, sd, exclude_same_image, static_cast<float>(scale), g1.data_ptr<scalar_t>(),
-          g2 != nullptr ? g2->data_ptr<scalar_t>() : nullptr);
+      a.x1.data_ptr<scalar_t>(), a.x2.data_ptr<scalar_t>(), a.y1.data_ptr<scalar_t>(),
+      a.y2.data_ptr<scalar_t>(), a.lse.data_ptr<float>(), a.delta.data_ptr<float>(),
+      a.cell.data_ptr<int64_t>(), a.image_id.data_ptr<int64_t>(), a.order.data_ptr<int64_t>(),
+      a.offsets.data_ptr<int64_t>(), T, H, a.g, a.layout.strip, a.layout.strips_per_row,
+      a.layout.n_strips, a.sd, a.exclude_same_image, static_cast<float>(a.scale),
+      a.g1.data_ptr<scalar_t>(), a.g2 != nullptr ? a.g2->data_ptr<scalar_t>() : nullptr);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
 
@@ -240,10 +235,11 @@ void launch_bwd_tiled_pass_for(const BwdPassArgs& a) {
     using scalar_t = typename decltype(tag)::type;
     constexpr int C = decltype(cc)::value;
     constexpr int G = decltype(heads)::value;
-    const auto pass = a.kv ? launch_pass<scalar_t, C, true, G, W>
-                           : launch_pass<scalar_t, C, false, G, W>;
-    pass(a.x1, a.x2, a.y1, a.y2, a.lse, a.delta, a.cell, a.image_id, a.order, a.offsets, a.g,
-         a.layout, a.sd, a.exclude_same_image, a.scale, a.g1, a.g2);
+    if (a.kv) {
+      launch_pass<scalar_t, C, true, G, W>(a);
+    } else {
+      launch_pass<scalar_t, C, false, G, W>(a);
+    }
   });
 }
 

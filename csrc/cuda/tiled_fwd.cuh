@@ -212,25 +212,21 @@ __global__ void __launch_bounds__(W * kWarpSize, tile_min_blocks(C, W))
 }
 
 template <typename scalar_t, int C, int G, int W>
-void launch_fwd_tiled(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
-                      const at::Tensor& cell, const at::Tensor& image_id,
-                      const at::Tensor& order, const at::Tensor& offsets, const WindowGeom& g,
-                      const TiledLayout& layout, const SortedSide& sd,
-                      bool exclude_same_image, double scale, at::Tensor& out,
-                      at::Tensor& lse) {
-  const int64_t T = q.size(0), H = q.size(1);
-  const dim3 grid(static_cast<unsigned>(layout.n_strips + 1),
+void launch_fwd_tiled(const FwdTiledArgs& a) {
+  const int64_t T = a.q.size(0), H = a.q.size(1);
+  const dim3 grid(static_cast<unsigned>(a.layout.n_strips + 1),
                   static_cast<unsigned>((H + G - 1) / G));
   const auto kernel = attention_fwd_tiled_kernel<scalar_t, C, G, W>;
   const size_t smem = tiled_smem_bytes<C>(G);
   static std::atomic<uint64_t> smem_opted{0};
-  allow_dynamic_smem(kernel, smem, q.get_device(), smem_opted);
+  allow_dynamic_smem(kernel, smem, a.q.get_device(), smem_opted);
   kernel<<<grid, W * kWarpSize, smem, at::cuda::getCurrentCUDAStream()>>>(
-      q.data_ptr<scalar_t>(), k.data_ptr<scalar_t>(), v.data_ptr<scalar_t>(),
-      cell.data_ptr<int64_t>(), image_id.data_ptr<int64_t>(), order.data_ptr<int64_t>(),
-      offsets.data_ptr<int64_t>(), T, H, g, layout.strip, layout.strips_per_row,
-      layout.n_strips, sd, exclude_same_image, static_cast<float>(scale * 1.4426950408889634),  // log2(e)
-      out.data_ptr<scalar_t>(), lse.data_ptr<float>());
+      a.q.data_ptr<scalar_t>(), a.k.data_ptr<scalar_t>(), a.v.data_ptr<scalar_t>(),
+      a.cell.data_ptr<int64_t>(), a.image_id.data_ptr<int64_t>(), a.order.data_ptr<int64_t>(),
+      a.offsets.data_ptr<int64_t>(), T, H, a.g, a.layout.strip, a.layout.strips_per_row,
+      a.layout.n_strips, a.sd, a.exclude_same_image,
+      static_cast<float>(a.scale * 1.4426950408889634),  // log2(e)
+      a.out.data_ptr<scalar_t>(), a.lse.data_ptr<float>());
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
 
@@ -240,8 +236,7 @@ void launch_fwd_tiled_for(const FwdTiledArgs& a) {
   dispatch_tiled<kFwdMaxDim>(a.q.scalar_type(), a.q.size(2), a.layout,
                              [&](auto tag, auto cc, auto heads) {
     launch_fwd_tiled<typename decltype(tag)::type, decltype(cc)::value, decltype(heads)::value,
-                     W>(a.q, a.k, a.v, a.cell, a.image_id, a.order, a.offsets, a.g, a.layout,
-                        a.sd, a.exclude_same_image, a.scale, a.out, a.lse);
+                     W>(a);
   });
 }
 
