@@ -169,3 +169,36 @@ def test_extreme_h_stays_on_the_grid(cpu_backend, case):
     cell, _ = cdo.cylinder_bin(pts, n_theta=4, n_h=8, h_range=h_range, backend=cpu_backend)
     assert ((cell >= 0) & (cell < 4 * 8)).all(), cell
     assert (cell // 4).tolist() == expected_v
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_reference_sqrt_is_correctly_rounded(dtype):
+    """The reference's rho uses an IEEE (correctly rounded) square root, as the Warp and CUDA
+    kernels do: torch.sqrt on the CPU goes through MKL, which is not correctly rounded on
+    every CPU (1 ulp off for sqrt(1 - 2^-24) in float32 on AMD EPYC). numpy's sqrt is IEEE."""
+    import numpy as np
+
+    from crossdepth_ops.backends.torch_ref.cylinder_bin import sqrt_rn
+
+    info = torch.finfo(dtype)
+    one = torch.ones((), dtype=dtype)
+    special = torch.tensor(
+        [0.0, -0.0, 1.0, 4.0, math.inf, -1.0, math.nan, info.tiny, info.tiny / 8, info.max,
+         info.eps, 2.0**-60, 2.0**60],
+        dtype=dtype,
+    )
+    near_one = torch.cat([torch.nextafter(one, one * 2).reshape(1),
+                          torch.nextafter(one, one * 0).reshape(1)])
+    g = torch.Generator().manual_seed(0)
+    # sums of two squares (rho^2 of the binning) and values spread over the exponent range
+    xy = torch.randn(2, 200_000, generator=g, dtype=torch.float64).to(dtype)
+    spread = torch.exp2(torch.empty(100_000, dtype=torch.float64).uniform_(-120, 120, generator=g))
+    a = torch.cat([special, near_one, xy[0] * xy[0] + xy[1] * xy[1], spread.to(dtype)])
+    got = sqrt_rn(a).numpy()
+    with np.errstate(invalid="ignore"):
+        want = np.sqrt(a.numpy())
+    nan = np.isnan(want)
+    assert nan.sum() == 2 and np.array_equal(np.isnan(got), nan)  # sqrt(-1), sqrt(NaN)
+    bits = np.uint32 if dtype == torch.float32 else np.uint64
+    wrong = np.flatnonzero(got[~nan].view(bits) != want[~nan].view(bits))
+    assert wrong.size == 0, f"{wrong.size} roots not correctly rounded: {a[~nan][wrong[:3]]}"

@@ -11,6 +11,63 @@ RHO_MIN = 1e-6
 DEGENERATE_RANGE = 1e-12
 
 
+def _two_prod(a: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
+    """a * b = p + e exactly (Dekker, without FMA: every step is its own rounded torch op).
+
+    Valid while nothing over- or underflows (|a|, |b| in about [2^-480, 2^480] for float64).
+    """
+    p = a * b
+    split = 134217729.0  # 2^27 + 1
+    t = split * a
+    a_hi = t - (t - a)
+    a_lo = a - a_hi
+    t = split * b
+    b_hi = t - (t - b)
+    b_lo = b - b_hi
+    e = ((a_hi * b_hi - p) + a_hi * b_lo + a_lo * b_hi) + a_lo * b_lo
+    return p, e
+
+
+def sqrt_rn(a: Tensor) -> Tensor:
+    """IEEE square root (correctly rounded), what the Warp and CUDA backends compute.
+
+    torch.sqrt on the CPU calls MKL VML (VML_HA: error up to about 1 ulp). Where MKL takes its
+    generic code path (non-Intel CPUs, e.g. AMD EPYC) that is not correctly rounded: float32
+    sqrt(1 - 2^-24) gives 1.0. float32 (and narrower): the float64 square root rounded once to
+    the dtype, correct for any float64 error far below 2^-50 relative (sqrt of a 24-bit number
+    is never that close to a 24-bit midpoint). float64: Tuckerman's rounding test, r is
+    RN(sqrt(a)) iff pred(r) * r < a <= r * succ(r), with exact products; each step moves r
+    by one ulp toward the correctly rounded root (two steps: up to 2 ulps of error). On other
+    devices torch.sqrt itself.
+
+    Args:
+        a: (...) float tensor.
+
+    Returns:
+        (...) a's dtype: RN(sqrt(a)); NaN for a < 0 or NaN, inf for inf, -0 for -0.
+    """
+    if a.device.type != "cpu":  # CUDA's sqrt is correctly rounded
+        return torch.sqrt(a)
+    if a.dtype != torch.float64:
+        return torch.sqrt(a.double()).to(a.dtype)
+    # scale by 2^(+-1000) (exact) so that the products below neither over- nor underflow
+    small = a < 2.0**-900
+    large = a > 2.0**900
+    s = torch.where(small, a * 2.0**1000, torch.where(large, a * 2.0**-1000, a))
+    r = torch.sqrt(s)
+    inf = torch.tensor(math.inf, dtype=s.dtype, device=s.device)
+    fix = torch.isfinite(s) & (s > 0)
+    for _ in range(2):
+        up = torch.nextafter(r, inf)
+        down = torch.nextafter(r, torch.zeros_like(r))
+        p, e = _two_prod(r, up)
+        go_up = (s - p) > e  # s > r * up
+        p, e = _two_prod(down, r)
+        go_down = (s - p) <= e  # s <= down * r
+        r = torch.where(fix & go_up, up, torch.where(fix & go_down, down, r))
+    return torch.where(small, r * 2.0**-500, torch.where(large, r * 2.0**500, r))
+
+
 def token_validity(points: Tensor, valid: Tensor) -> Tensor:
     """(T,) bool: the caller's mask and finite coordinates and rho > 1e-6.
 
@@ -19,7 +76,7 @@ def token_validity(points: Tensor, valid: Tensor) -> Tensor:
         valid: (T,) bool.
     """
     finite = torch.isfinite(points).all(dim=1)
-    rho = torch.sqrt(points[:, 0] * points[:, 0] + points[:, 1] * points[:, 1])
+    rho = sqrt_rn(points[:, 0] * points[:, 0] + points[:, 1] * points[:, 1])
     return valid & finite & (rho > RHO_MIN)
 
 
@@ -34,7 +91,7 @@ def cylinder_coordinates(points: Tensor) -> tuple[Tensor, Tensor]:
         (NaN/Inf where the token is invalid).
     """
     x, y, z = points[:, 0], points[:, 1], points[:, 2]
-    rho = torch.sqrt(x * x + y * y)
+    rho = sqrt_rn(x * x + y * y)
     return torch.atan2(y, x), z / rho
 
 
