@@ -10,17 +10,23 @@
 #   bash scripts/device_next.sh warps    # ~6 min: 4x/1M timing with the eight-warp tiled
 #                                        #   variants, then the CUDA tests (pending first) for 120 s
 #   bash scripts/device_next.sh warps-short  # ~5 min: as warps, tests for 60 s, memcheck only
-#   bash scripts/device_next.sh warps-tiny   # under 3 min: 4x timing with tiled_w8, 35 s of tests
+#   bash scripts/device_next.sh warps-tiny   # under 3 min: 4x timing, forced W, 35 s of tests
+#   bash scripts/device_next.sh verify   # ~5 min: the CUDA tests (pending first) for 130 s,
+#                                        #   memcheck, then 4x/1M timing of the forward's W
 # Each builds (sm_90); the test sizes run the CUDA tests with the sanitizers beside them, the
 # ones listed in scripts/gpu_tests_pending.txt (when it exists: never run on a GPU) first,
 # then the rest in file order; report and goals run the benchmark report. Files come back
 # through scripts/device_call.sh ($OUT/all.tar.gz, summaries).
 # Pick the size from `status`'s budget_left_s: full (timeout_s 600) from 800 s, medium
 # (timeout_s 450) from 620 s, warps (timeout_s 400) from 560 s, short (timeout_s 300) from
-# 460 s, warps-short (timeout_s 320) from 440 s, goals (timeout_s 260) from 400 s (at 371 s
-# left a failed H100 start cost 180 s and the H200 was then refused), tiny (timeout_s 230)
-# from 330 s (a start was refused at 305 s left), warps-tiny (timeout_s 170) while `status`
-# still says can_start_another (it ran at 269 s left).
+# 460 s, verify (timeout_s 340) from 450 s, warps-short (timeout_s 320) from 440 s, goals
+# (timeout_s 260) from 400 s (at 371 s left a failed H100 start cost 180 s and the H200 was
+# then refused), tiny (timeout_s 230) from 330 s (a start was refused at 305 s left and at
+# 164 s), warps-tiny (timeout_s 170) while `status` still says can_start_another (it ran at
+# 269 s left).
+# PATCHES (space-separated patch files, e.g. scripts/patches/w8-forward-default.patch) are
+# applied to this copy of the tree first (patch -p1), so the build, the test ids and the
+# pending list are the patched tree's (on the device that is its copy; locally, your tree).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 size=${1:-short}
@@ -28,7 +34,8 @@ pending=scripts/gpu_tests_pending.txt
 all_tests="tests/test_cuda_random.py tests/test_cuda_backend.py"
 first=build
 after=
-w8=tiled_w8,tiled_w8_s2,tiled_w8_s4  # cuda_timing.py's eight-warp variants
+# cuda_timing.py's forced-warps variants (tiled_w4 exists with w8-forward-default.patch)
+w8=tiled_w4,tiled_w8,tiled_w8_s2,tiled_w8_s4
 case $size in
     full)
         limit=560
@@ -57,8 +64,14 @@ case $size in
     warps-tiny)
         limit=160
         export T_BUILD=90 T_TEST=35 T_SANITIZE=30 SAN_TOOLS=memcheck T_TIMING=35
-        export CUDA_TIMING_CONFIGS=4x CUDA_TIMING_VARIANTS=tiled_w8
+        export CUDA_TIMING_CONFIGS=4x CUDA_TIMING_VARIANTS=tiled_w4,tiled_w8
         first="build timing"
+        ;;
+    verify)
+        limit=300
+        export T_BUILD=110 T_TEST=130 T_SANITIZE=40 SAN_TOOLS=memcheck T_TIMING=70
+        export CUDA_TIMING_CONFIGS=4x,1M CUDA_TIMING_VARIANTS=tiled_w4,tiled_w8
+        after=timing
         ;;
     short)
         limit=260
@@ -80,8 +93,12 @@ case $size in
         after=bench
         ;;
     *)
-        echo "usage: device_next.sh full|medium|warps|warps-short|warps-tiny|short|tiny|report|goals"; exit 2 ;;
+        echo "usage: device_next.sh full|medium|warps|warps-short|warps-tiny|verify|short|tiny|report|goals"; exit 2 ;;
 esac
+for p in ${PATCHES:-}; do
+    patch -p1 --no-backup-if-mismatch < "$p" || { echo "patch FAILED: $p"; exit 1; }
+    echo "applied $p"
+done
 if [ "$after" = bench ]; then  # the report sizes: build, then the report, no tests
     exec bash scripts/device_call.sh "$limit" bash scripts/device_run.sh build bench
 fi
