@@ -190,9 +190,11 @@ def test_reference_sqrt_is_correctly_rounded(dtype):
     near_one = torch.cat([torch.nextafter(one, one * 2).reshape(1),
                           torch.nextafter(one, one * 0).reshape(1)])
     g = torch.Generator().manual_seed(0)
-    # sums of two squares (rho^2 of the binning) and values spread over the exponent range
+    # sums of two squares (rho^2 of the binning) and values spread over the whole exponent
+    # range, subnormals included (float64: the rescaled branches below 2^-900 and above 2^900)
     xy = torch.randn(2, 200_000, generator=g, dtype=torch.float64).to(dtype)
-    spread = torch.exp2(torch.empty(100_000, dtype=torch.float64).uniform_(-120, 120, generator=g))
+    lo, hi = math.log2(info.tiny) - 20, math.log2(info.max) - 0.5
+    spread = torch.exp2(torch.empty(100_000, dtype=torch.float64).uniform_(lo, hi, generator=g))
     a = torch.cat([special, near_one, xy[0] * xy[0] + xy[1] * xy[1], spread.to(dtype)])
     got = sqrt_rn(a).numpy()
     with np.errstate(invalid="ignore"):
