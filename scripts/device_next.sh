@@ -25,8 +25,8 @@
 # 164 s), warps-tiny (timeout_s 170) while `status` still says can_start_another (it ran at
 # 269 s left).
 # PATCHES (space-separated patch files, e.g. scripts/patches/w8-forward-default.patch) are
-# applied to this copy of the tree first (patch -p1), so the build, the test ids and the
-# pending list are the patched tree's (on the device that is its copy; locally, your tree).
+# applied to this copy of the tree first (scripts/apply_patches.sh), so the build, the test
+# ids and the pending list are the patched tree's (on the device its copy; locally, yours).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 size=${1:-short}
@@ -35,30 +35,30 @@ all_tests="tests/test_cuda_random.py tests/test_cuda_backend.py"
 first=build
 after=
 # cuda_timing.py's forced-warps variants (tiled_w4 exists with w8-forward-default.patch)
-w8=tiled_w4,tiled_w8,tiled_w8_s2,tiled_w8_s4
+warps_variants=tiled_w4,tiled_w8,tiled_w8_s2,tiled_w8_s4
 case $size in
     full)
         limit=560
         export T_BUILD=150 T_TEST=280 T_SANITIZE=60 T_TIMING=120
-        export CUDA_TIMING_VARIANTS=$w8
+        export CUDA_TIMING_VARIANTS=$warps_variants
         after=timing
         ;;
     medium)
         limit=400
         export T_BUILD=150 T_TEST=190 T_SANITIZE=50 T_TIMING=60
-        export CUDA_TIMING_CONFIGS=4x,1M CUDA_TIMING_VARIANTS=$w8
+        export CUDA_TIMING_CONFIGS=4x,1M CUDA_TIMING_VARIANTS=$warps_variants
         after=timing
         ;;
     warps)
         limit=370
         export T_BUILD=150 T_TEST=120 T_SANITIZE=50 T_TIMING=90
-        export CUDA_TIMING_CONFIGS=4x,1M CUDA_TIMING_VARIANTS=$w8
+        export CUDA_TIMING_CONFIGS=4x,1M CUDA_TIMING_VARIANTS=$warps_variants
         first="build timing"
         ;;
     warps-short)
         limit=300
         export T_BUILD=150 T_TEST=60 T_SANITIZE=60 SAN_TOOLS=memcheck T_TIMING=90
-        export CUDA_TIMING_CONFIGS=4x,1M CUDA_TIMING_VARIANTS=$w8
+        export CUDA_TIMING_CONFIGS=4x,1M CUDA_TIMING_VARIANTS=$warps_variants
         first="build timing"
         ;;
     warps-tiny)
@@ -95,10 +95,8 @@ case $size in
     *)
         echo "usage: device_next.sh full|medium|warps|warps-short|warps-tiny|verify|short|tiny|report|goals"; exit 2 ;;
 esac
-for p in ${PATCHES:-}; do
-    patch -p1 --no-backup-if-mismatch < "$p" || { echo "patch FAILED: $p"; exit 1; }
-    echo "applied $p"
-done
+# shellcheck disable=SC2086
+bash scripts/apply_patches.sh ${PATCHES:-} || exit 1
 if [ "$after" = bench ]; then  # the report sizes: build, then the report, no tests
     exec bash scripts/device_call.sh "$limit" bash scripts/device_run.sh build bench
 fi

@@ -11,13 +11,9 @@ set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-$PWD/benchmarks/out}
 mkdir -p "$OUT"
-for p in ${PATCHES:-}; do
-    if patch -p1 --no-backup-if-mismatch < "$p" >> "$OUT/patch.log" 2>&1; then
-        echo "applied $p" | tee -a "$OUT/summary.txt"
-    else
-        echo "patch FAILED: $p" | tee -a "$OUT/summary.txt"; cat "$OUT/patch.log"; exit 1
-    fi
-done
+# shellcheck disable=SC2086
+PATCH_LOG=$OUT/patch.log bash scripts/apply_patches.sh ${PATCHES:-} | tee -a "$OUT/summary.txt"
+[ "${PIPESTATUS[0]}" -eq 0 ] || exit 1
 # shellcheck disable=SC2086
 bash scripts/device_run.sh ${FIRST_STAGES:-build}
 OUT=$OUT/san bash scripts/device_run.sh sanitize > /dev/null 2>&1 &

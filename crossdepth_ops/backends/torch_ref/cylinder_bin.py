@@ -68,31 +68,40 @@ def sqrt_rn(a: Tensor) -> Tensor:
     return torch.where(small, r * 2.0**-500, torch.where(large, r * 2.0**500, r))
 
 
-def token_validity(points: Tensor, valid: Tensor) -> Tensor:
+def cylinder_radius(points: Tensor) -> Tensor:
+    """(T,) rho = sqrt(x^2 + y^2), correctly rounded (sqrt_rn), in the points' dtype.
+
+    Args:
+        points: (T, 3) float32/float64, rig frame.
+    """
+    x, y = points[:, 0], points[:, 1]
+    return sqrt_rn(x * x + y * y)
+
+
+def token_validity(points: Tensor, valid: Tensor, rho: Tensor) -> Tensor:
     """(T,) bool: the caller's mask and finite coordinates and rho > 1e-6.
 
     Args:
         points: (T, 3) float32/float64.
         valid: (T,) bool.
+        rho: (T,) cylinder_radius(points).
     """
     finite = torch.isfinite(points).all(dim=1)
-    rho = sqrt_rn(points[:, 0] * points[:, 0] + points[:, 1] * points[:, 1])
     return valid & finite & (rho > RHO_MIN)
 
 
-def cylinder_coordinates(points: Tensor) -> tuple[Tensor, Tensor]:
+def cylinder_coordinates(points: Tensor, rho: Tensor) -> tuple[Tensor, Tensor]:
     """Central projection onto the unit cylinder.
 
     Args:
         points: (T, 3) float32/float64, rig frame.
+        rho: (T,) cylinder_radius(points).
 
     Returns:
         theta (T,) = atan2(y, x) in [-pi, pi] and h (T,) = z / rho, in the points' dtype
         (NaN/Inf where the token is invalid).
     """
-    x, y, z = points[:, 0], points[:, 1], points[:, 2]
-    rho = sqrt_rn(x * x + y * y)
-    return torch.atan2(y, x), z / rho
+    return torch.atan2(points[:, 1], points[:, 0]), points[:, 2] / rho
 
 
 def frame_h_range(h: Tensor, ok: Tensor, frame_id: Tensor, n_frames: int) -> Tensor:
@@ -137,8 +146,9 @@ def cylinder_bin(
     Returns:
         cell (T,) int64 (-1 for invalid tokens) and h_range (n_frames, 2) points.dtype.
     """
-    ok = token_validity(points, valid)
-    theta, h = cylinder_coordinates(points)
+    rho = cylinder_radius(points)  # once: sqrt_rn is several ops on the CPU
+    ok = token_validity(points, valid, rho)
+    theta, h = cylinder_coordinates(points, rho)
     if h_range is None:
         h_range = frame_h_range(h, ok, frame_id, n_frames)
     h_min = h_range[frame_id, 0]
