@@ -20,10 +20,10 @@
 # Pick the size from `status`'s budget_left_s: full (timeout_s 600) from 800 s, medium
 # (timeout_s 450) from 620 s, warps (timeout_s 400) from 560 s, short (timeout_s 300) from
 # 460 s, verify (timeout_s 340) from 450 s, warps-short (timeout_s 320) from 440 s, goals
-# (timeout_s 260) from 400 s (at 371 s left a failed H100 start cost 180 s and the H200 was
-# then refused), tiny (timeout_s 230) from 330 s (a start was refused at 305 s left and at
-# 164 s; at 344 s a failed start cost 180 s, then none could be started), warps-tiny
-# (timeout_s 170) while `status` still says can_start_another (it ran at 269 s left).
+# (timeout_s 260) from 400 s, tiny (timeout_s 230) from 330 s, warps-tiny (timeout_s 170)
+# while `status` still says can_start_another. A failed start costs about 180 s (H100, then
+# H200); at 344 s left one ended the budget, twice. benchmarks/notes_cuda.md records each
+# call, what it cost and what came back.
 # PATCHES (space-separated patch files, e.g. scripts/patches/w8-forward-default.patch) are
 # applied to this copy of the tree first (scripts/apply_patches.sh), so the build, the test
 # ids and the pending list are the patched tree's (on the device its copy; locally, yours).
