@@ -22,8 +22,8 @@
 # 460 s, verify (timeout_s 340) from 450 s, warps-short (timeout_s 320) from 440 s, goals
 # (timeout_s 260) from 400 s, tiny (timeout_s 230) from 330 s, warps-tiny (timeout_s 170)
 # while `status` still says can_start_another. A failed start costs about 180 s (H100, then
-# H200); at 344 s left one ended the budget, twice. benchmarks/notes_cuda.md records each
-# call, what it cost and what came back.
+# H200) and none is tried with about 305 s left or less, so one failing from under 490 s
+# ends the session's device time. benchmarks/notes_cuda.md records each call and its cost.
 # PATCHES (space-separated patch files, e.g. scripts/patches/w8-forward-default.patch) are
 # applied to this copy of the tree first (scripts/apply_patches.sh), so the build, the test
 # ids and the pending list are the patched tree's (on the device its copy; locally, yours).
