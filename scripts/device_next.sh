@@ -20,11 +20,11 @@
 # Pick the size from `status`'s budget_left_s: full (timeout_s 600) from 800 s, medium
 # (timeout_s 450) from 620 s, warps (timeout_s 400) from 560 s, short (timeout_s 300) from
 # 460 s, verify (timeout_s 340) from 450 s, warps-short (timeout_s 320) from 440 s, goals
-# (timeout_s 260) from 400 s, tiny (timeout_s 230) from 330 s; below 330 s make no call (a
-# warps-tiny at 269 s left was refused as too little time and still cost 90 s, in the
-# twentieth session). A failed start costs about 180 s (H100, then
-# H200) and none is tried with about 305 s left or less, so one failing from under 490 s
-# ends the session's device time. benchmarks/notes_cuda.md records each call and its cost.
+# (timeout_s 260) from 400 s, tiny (timeout_s 230) or warps-tiny (timeout_s 170) from 330 s;
+# below 330 s make no call (it is refused as too little time and still charged). A failed
+# start costs about 180 s (H100, then H200) and none is tried with about 305 s left or less,
+# so one failing from under 490 s ends the session's device time. benchmarks/notes_cuda.md
+# records each call and its cost.
 # PATCHES (space-separated patch files, e.g. scripts/patches/w8-forward-default.patch) are
 # applied to this copy of the tree first (scripts/apply_patches.sh), so the build, the test
 # ids and the pending list are the patched tree's (on the device its copy; locally, yours).
