@@ -21,11 +21,9 @@
 # (timeout_s 450) from 620 s, warps (timeout_s 400) from 560 s, short (timeout_s 300) from
 # 460 s, verify (timeout_s 340) from 450 s, warps-short (timeout_s 320) from 440 s, goals
 # (timeout_s 260) from 400 s, tiny (timeout_s 230) or warps-tiny (timeout_s 170) from 360 s;
-# below 360 s make no call (it is refused as too little time and still charged: at 359 s in
-# the 24th and 25th sessions, 180 s each; earlier sessions' 359 s calls were still tried).
-# A failed start costs about 180 s (H100, then H200), so one failing from under 540 s ends the
-# session's device time. benchmarks/notes_cuda.md
-# records each call and its cost.
+# below 360 s make no call (it is refused as too little time and still charged). A failed
+# start costs about 180 s (H100, then H200), so one failing from under 540 s ends the
+# session's device time. benchmarks/notes_cuda.md records each call and its cost.
 # PATCHES (space-separated patch files, e.g. scripts/patches/w8-forward-default.patch) are
 # applied to this copy of the tree first (scripts/apply_patches.sh), so the build, the test
 # ids and the pending list are the patched tree's (on the device its copy; locally, yours).
