@@ -13,8 +13,11 @@ the tiled kernels with one head per block (``fwd_tiled_h1_ms``, ``bwd_tiled_h1_m
 CROSSDEPTH_OPS_CUDA_TILED_HEADS=1) and with strips of 1, 2, 4 and 8 cells (``fwd_tiled_s4_ms``
 ...; CROSSDEPTH_OPS_CUDA_TILED_STRIP), and in sorted space (``*_tiled_sorted_ms``,
 CROSSDEPTH_OPS_CUDA_TILED_SORTED=1; with one head per block ``*_tiled_sorted_h1_ms``), and
-with eight warps per block (``*_tiled_w8_ms``, its own automatic layout, and with strips of
-2 and 4 cells, ``*_tiled_w8_s2_ms``, ``*_tiled_w8_s4_ms``; CROSSDEPTH_OPS_CUDA_TILED_WARPS=8).
+with the warps per block forced (the tiled forward takes 8, or 4 where its strips are one
+cell, and the backward 4 by default): the forward with four (``fwd_tiled_w4_ms``;
+CROSSDEPTH_OPS_CUDA_TILED_WARPS=4), both with eight (``*_tiled_w8_ms``, their own automatic
+layout), and with eight and strips of 2 and 4 cells (``*_tiled_w8_s2_ms``,
+``*_tiled_w8_s4_ms``; CROSSDEPTH_OPS_CUDA_TILED_WARPS=8).
 CUDA_TIMING_CONFIGS and CUDA_TIMING_VARIANTS pick subsets.
 At 1M only the attention kernels are timed. The JSON is rewritten after every config.
 """
@@ -59,9 +62,10 @@ def bench(fn: Callable[[], object], iters: int = 200, warm: int = 20) -> float:
 # without the wide lane groups); "tiled_h1" the tiled kernels with one head per block
 # (CROSSDEPTH_OPS_CUDA_TILED_HEADS=1, the block layout before change 6).
 # "tiled_s<S>" the tiled kernels with strips of S cells (CROSSDEPTH_OPS_CUDA_TILED_STRIP=S;
-# "tiled" is the automatic width); "tiled_w8*" with eight warps per block
-# (CROSSDEPTH_OPS_CUDA_TILED_WARPS=8). CUDA_TIMING_VARIANTS (comma-separated names) times a subset;
-# "warp" and "tiled" always run (the relative differences compare them).
+# "tiled" is the automatic width); "tiled_w4" / "tiled_w8*" with four / eight warps per block
+# (CROSSDEPTH_OPS_CUDA_TILED_WARPS; "tiled_w4" only in the forward, where it can differ from
+# "tiled": ONLY_IN). CUDA_TIMING_VARIANTS (comma-separated
+# names) times a subset; "warp" and "tiled" always run (the relative differences compare them).
 ALL_VARIANTS = {
     "warp": {},
     "warp_narrow": {"CROSSDEPTH_OPS_CUDA_LANES": "narrow"},
@@ -71,10 +75,12 @@ ALL_VARIANTS = {
     "tiled_sorted": {"CROSSDEPTH_OPS_CUDA_TILED_SORTED": "1"},
     "tiled_sorted_h1": {"CROSSDEPTH_OPS_CUDA_TILED_SORTED": "1",
                         "CROSSDEPTH_OPS_CUDA_TILED_HEADS": "1"},
+    "tiled_w4": {"CROSSDEPTH_OPS_CUDA_TILED_WARPS": "4"},
     "tiled_w8": {"CROSSDEPTH_OPS_CUDA_TILED_WARPS": "8"},
     **{f"tiled_w8_s{s}": {"CROSSDEPTH_OPS_CUDA_TILED_WARPS": "8",
                           "CROSSDEPTH_OPS_CUDA_TILED_STRIP": str(s)} for s in (2, 4)},
 }
+ONLY_IN = {"tiled_w4": "fwd"}
 _chosen = os.environ.get("CUDA_TIMING_VARIANTS")
 VARIANTS = {
     name: env for name, env in ALL_VARIANTS.items()
@@ -103,7 +109,7 @@ def time_fwd_kernels(q, k, v, geo, iters: int, narrow: bool = True) -> dict:
     r = {}
     outs = {}
     for name, env in VARIANTS.items():
-        if name == "warp_narrow" and not narrow:
+        if (name == "warp_narrow" and not narrow) or ONLY_IN.get(name, "fwd") != "fwd":
             continue
         algo = name.split("_")[0]
         with env_set({"CROSSDEPTH_OPS_CUDA_FWD": algo, **env}):
@@ -123,7 +129,7 @@ def time_bwd_kernels(q, k, v, geo, iters: int, narrow: bool = True) -> dict:
     go = torch.randn_like(q)
     r, grads = {}, {}
     for name, env in VARIANTS.items():
-        if name == "warp_narrow" and not narrow:
+        if (name == "warp_narrow" and not narrow) or ONLY_IN.get(name, "bwd") != "bwd":
             continue
         algo = name.split("_")[0]
         with env_set({"CROSSDEPTH_OPS_CUDA_BWD": algo, **env}):

@@ -36,8 +36,8 @@ TORCH_LIBRARY_FRAGMENT(crossdepth_ops, m) {
       "int n_theta, int n_h, int window, bool exclude_same_image, float scale) "
       "-> (Tensor, Tensor, Tensor)");
   m.def(
-      "cuda_tiled_layout(int T, int H, int C, int n_theta, int n_h, int window, int n_frames) "
-      "-> int[]",
+      "cuda_tiled_layout(int T, int H, int C, int n_theta, int n_h, int window, int n_frames, "
+      "bool backward=False) -> int[]",
       &crossdepth_ops::tiled_layout_cuda);
 }
 

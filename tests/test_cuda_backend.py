@@ -1023,58 +1023,87 @@ def _layout_op():
 
 
 @pytest.mark.parametrize(
-    ("tokens", "n_theta", "n_h", "window", "env", "warps", "expected"),
+    ("tokens", "n_theta", "n_h", "window", "env", "warps", "backward", "expected"),
     [
-        # (S, G, n_strips, W); W = 4 warps per block unless CROSSDEPTH_OPS_CUDA_TILED_WARPS=8
-        (5_760, 360, 128, 5, None, "4", (8, 4, 45 * 128, 4)),  # paper: 0.125 tokens per cell
-        (92_160, 360, 128, 5, None, "4", (4, 4, 90 * 128, 4)),  # 4x: 2 per cell
-        (1_044_480, 360, 128, 5, None, "4", (1, 2, 360 * 128, 4)),  # 1M: 22.7 per cell
-        (4_000_000, 360, 128, 5, None, "4", (1, 1, 360 * 128, 4)),
-        (10, 9, 2, 7, None, "4", (3, 4, 3 * 2, 4)),  # S + 2r <= n_theta: 8 clamped to 3
-        (10, 3, 2, 5, None, "4", (1, 4, 3 * 2, 4)),  # no strip fits: 1
-        (100, 3, 2, 5, None, "4", (1, 2, 3 * 2, 4)),  # 17 per cell: two tiles, G = 2
-        (92_160, 360, 128, 5, "16", "4", (16, 2, 23 * 128, 4)),  # forced; 360 = 22 x 16 + 8
-        (92_160, 13, 4, 5, "16", "4", (9, 1, 2 * 4, 4)),  # forced, clamped to 13 - 4
-        (92_160, 360, 128, 5, None, "x", (4, 4, 90 * 128, 4)),  # not 8: W = 4
+        # (S, G, n_strips, W); W forced by CROSSDEPTH_OPS_CUDA_TILED_WARPS=4|8, else 8 for the
+        # forward (4 where its strips are one cell, S = 1) and 4 for the backward passes
+        (5_760, 360, 128, 5, None, "4", False, (8, 4, 45 * 128, 4)),  # paper: 0.125 per cell
+        (92_160, 360, 128, 5, None, "4", False, (4, 4, 90 * 128, 4)),  # 4x: 2 per cell
+        (1_044_480, 360, 128, 5, None, "4", False, (1, 2, 360 * 128, 4)),  # 1M: 22.7 per cell
+        (4_000_000, 360, 128, 5, None, "4", False, (1, 1, 360 * 128, 4)),
+        (10, 9, 2, 7, None, "4", False, (3, 4, 3 * 2, 4)),  # S + 2r <= n_theta: 8 clamped to 3
+        (10, 3, 2, 5, None, "4", False, (1, 4, 3 * 2, 4)),  # no strip fits: 1
+        (100, 3, 2, 5, None, "4", False, (1, 2, 3 * 2, 4)),  # 17 per cell: two tiles, G = 2
+        (92_160, 360, 128, 5, "16", "4", False, (16, 2, 23 * 128, 4)),  # 360 = 22 x 16 + 8
+        (92_160, 13, 4, 5, "16", "4", False, (9, 1, 2 * 4, 4)),  # forced, clamped to 13 - 4
         # W = 8: strips of at most 16 tokens on average, G = 4 up to two tiles, 2 up to four
-        (5_760, 360, 128, 5, None, "8", (8, 4, 45 * 128, 8)),
-        (92_160, 360, 128, 5, None, "8", (8, 4, 45 * 128, 8)),  # 4x: 16 per strip of 8
-        (1_044_480, 360, 128, 5, None, "8", (1, 4, 360 * 128, 8)),  # 1M: two tiles
-        (1_044_480, 360, 128, 5, "2", "8", (2, 2, 180 * 128, 8)),  # three tiles
-        (1_044_480, 360, 128, 5, "4", "8", (4, 1, 90 * 128, 8)),  # six tiles
-        (100, 3, 2, 5, None, "8", (1, 4, 3 * 2, 8)),  # 17 per cell: two tiles, G = 4
+        (5_760, 360, 128, 5, None, "8", False, (8, 4, 45 * 128, 8)),
+        (92_160, 360, 128, 5, None, "8", False, (8, 4, 45 * 128, 8)),  # 4x: 16 per strip of 8
+        (1_044_480, 360, 128, 5, None, "8", False, (1, 4, 360 * 128, 8)),  # 1M: two tiles
+        (1_044_480, 360, 128, 5, "2", "8", False, (2, 2, 180 * 128, 8)),  # three tiles
+        (1_044_480, 360, 128, 5, "4", "8", False, (4, 1, 90 * 128, 8)),  # six tiles
+        (100, 3, 2, 5, None, "8", False, (1, 4, 3 * 2, 8)),  # 17 per cell: two tiles, G = 4
+        # unset (or not 4 or 8): the forward takes W = 8 where S > 1, else 4; the backward
+        # passes W = 4
+        (92_160, 360, 128, 5, None, None, False, (8, 4, 45 * 128, 8)),
+        (92_160, 360, 128, 5, None, None, True, (4, 4, 90 * 128, 4)),
+        (1_044_480, 360, 128, 5, None, None, False, (1, 2, 360 * 128, 4)),  # 1M: S = 1
+        (1_044_480, 360, 128, 5, None, None, True, (1, 2, 360 * 128, 4)),
+        (1_044_480, 360, 128, 5, "2", None, False, (2, 2, 180 * 128, 8)),  # forced S = 2
+        (92_160, 360, 128, 5, "1", None, False, (1, 4, 360 * 128, 4)),  # forced S = 1
+        (10, 3, 2, 5, None, None, False, (1, 4, 3 * 2, 4)),  # no strip fits: S = 1, W = 4
+        (10, 9, 2, 7, None, None, False, (3, 4, 3 * 2, 8)),  # clamped to S = 3: W = 8
+        (92_160, 360, 128, 5, None, "x", False, (8, 4, 45 * 128, 8)),
+        (92_160, 360, 128, 5, None, "x", True, (4, 4, 90 * 128, 4)),
+        # forced W applies to the backward passes too
+        (92_160, 360, 128, 5, None, "8", True, (8, 4, 45 * 128, 8)),
+        (1_044_480, 360, 128, 5, None, "4", True, (1, 2, 360 * 128, 4)),
     ],
 )
 def test_tiled_layout_follows_mean_occupancy(monkeypatch, tokens, n_theta, n_h, window, env,
-                                             warps, expected):
+                                             warps, backward, expected):
     """Strip width S: the largest of 8, 4, 2 with at most 2 W tokens per strip on average
     (else 1), at most n_theta - 2r; heads per block G from the tiles per strip (8 heads,
-    C = 48) and the warps per block W."""
+    C = 48) and the warps per block W (unless forced: the forward's 8, or 4 where S = 1, and
+    the backward's 4)."""
     op = _layout_op()
     monkeypatch.delenv("CROSSDEPTH_OPS_CUDA_TILED_HEADS", raising=False)
-    monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_WARPS", warps)
-    if env is None:
-        monkeypatch.delenv("CROSSDEPTH_OPS_CUDA_TILED_STRIP", raising=False)
-    else:
-        monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_STRIP", env)
-    assert tuple(op(tokens, 8, 48, n_theta, n_h, window, 1)) == expected
+    for name, val in (("TILED_STRIP", env), ("TILED_WARPS", warps)):
+        if val is None:
+            monkeypatch.delenv(f"CROSSDEPTH_OPS_CUDA_{name}", raising=False)
+        else:
+            monkeypatch.setenv(f"CROSSDEPTH_OPS_CUDA_{name}", val)
+    assert tuple(op(tokens, 8, 48, n_theta, n_h, window, 1, backward)) == expected
+    if not backward:  # the default argument is the forward's layout
+        assert tuple(op(tokens, 8, 48, n_theta, n_h, window, 1)) == expected
 
 
 @pytest.mark.parametrize("n", [100, 200, 400, 1000])
 def test_tiled_kernels_take_the_layout(monkeypatch, n):
-    """Unset, the tiled forward and backward run the strip width cuda_tiled_layout reports:
-    bit for bit the results of forcing that width."""
+    """Unset, the tiled forward and the tiled backward each run the layout cuda_tiled_layout
+    reports for them (strip width, heads and warps per block; the two differ in W): bit for
+    bit the results of forcing that layout."""
     fwd, bwd, layout = _tiled_or_skip(), _tiled_bwd_or_skip(), _layout_op()
     grid = _dense_grid(n, 100, 1, 5, n_images=3, seed=n, invalid=0.0)
     q, k, v = _qkv(grid.n_tokens, 2, 32, torch.bfloat16, n)
     go = torch.randn_like(q)
     scale = 32**-0.5
-    monkeypatch.delenv("CROSSDEPTH_OPS_CUDA_TILED_STRIP", raising=False)
-    strip = layout(n, 2, 32, 100, 1, 5, 1)[0]
+    names = ("TILED_STRIP", "TILED_HEADS", "TILED_WARPS")
+    for name in names:
+        monkeypatch.delenv(f"CROSSDEPTH_OPS_CUDA_{name}", raising=False)
+    fwd_layout, bwd_layout = (layout(n, 2, 32, 100, 1, 5, 1, b) for b in (False, True))
     auto = _tiled_fwd_bwd(fwd, bwd, q, k, v, go, grid, scale)
-    monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_STRIP", str(strip))
-    forced = _tiled_fwd_bwd(fwd, bwd, q, k, v, go, grid, scale)
-    _assert_tiled_bit_equal(auto, forced, f"auto differs from S = {strip}")
+
+    def force(lay) -> None:
+        for name, val in zip(names, (lay[0], lay[1], lay[3]), strict=True):
+            monkeypatch.setenv(f"CROSSDEPTH_OPS_CUDA_{name}", str(val))
+
+    force(fwd_layout)
+    out, lse = fwd(q, k, v, *grid_args(grid), scale)
+    force(bwd_layout)
+    forced = (out, lse, *bwd(go, q, k, v, out, lse, *grid_args(grid), scale))
+    _assert_tiled_bit_equal(auto, forced, f"auto differs from forward {fwd_layout}, "
+                                          f"backward {bwd_layout}")
 
 
 @pytest.mark.parametrize("dtype", LOW)

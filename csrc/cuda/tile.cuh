@@ -24,8 +24,9 @@ namespace crossdepth_ops {
 namespace cuda {
 namespace tile {
 
-// Warps per block W of the tiled kernels: 4 by default, 8 on request (tiled_warps). The
-// kernels take W, the block-wide helpers below its thread count, as a template argument.
+// Warps per block W of the tiled kernels: 8 for the forward, 4 for the backward passes, either
+// on request (tiled_layout). The kernels take W, the block-wide helpers below its thread
+// count, as a template argument; kTileWarps is the reference W of the register budget.
 constexpr int kTileWarps = 4;
 // Blocks per SM the tiled forward's registers are budgeted for: 4 (up to 128 registers) for
 // C <= 48, 3 (up to 170) for C <= 96, 2 above. At C = 48, 128 registers spill 8-12 bytes in
@@ -591,12 +592,29 @@ inline void allow_dynamic_smem(Kernel kernel, size_t bytes, int device,
   done.fetch_or(bit, std::memory_order_relaxed);
 }
 
-// Warps per block W of the tiled kernels (forward and both backward passes): 4, or 8 with
-// CROSSDEPTH_OPS_CUDA_TILED_WARPS=8 (read on every call; any other value keeps 4). A block
-// runs its (16-row tile, head) units W at a time and stages the window's chunks once per W
-// units, so with 8 warps a strip of up to twice the rows (or heads) stages its window once.
+// Which tiled kernel a layout is for: the forward, or the two backward passes (dQ, dK/dV).
+enum class TiledKernel { kForward, kBackward };
+
+// Warps per block W of the tiled kernels, chosen in tiled_layout: 8 for the forward where its
+// strips hold several cells (S > 1), else 4 (the backward passes always 4 by default);
+// CROSSDEPTH_OPS_CUDA_TILED_WARPS=4|8 forces one for all of them (read on every call; any
+// other value keeps the defaults). A block runs its (16-row tile, head) units W at a time and
+// stages the window's chunks once per W units, so with 8 warps a strip of up to twice the
+// rows (or heads) stages its window once. Measured on an H200 at 4x (bf16, H = 8, C = 48,
+// benchmarks/results/timing_cuda_nvidia-h200_2026-12-15_2225_w8.json): the forward took
+// 0.94 ms with 8 warps against 1.11 ms with 4, the backward 3.58 against 2.85 ms (its dQ pass
+// holds 167 registers a thread, so one 8-warp block fits an SM where three 4-warp ones did).
+// Where a strip is one cell (S = 1: the dense windows of 1M) its window serves one cell, so 8
+// warps save no staging (H100 at 1M, bf16, H = 8, C = 48, benchmarks/results/
+// timing_cuda_nvidia-h100_2026-12-21_1812_w8patch.json: 37.7 ms with 8 warps, S = 1, G = 4,
+// against 36.7 ms with 4, S = 1, G = 2; at 4x, S = 8: 0.95 against 1.14 ms).
 // The result does not depend on W (same chunks, same order, same arithmetic per row and head).
-inline int tiled_warps() { return env_is("CROSSDEPTH_OPS_CUDA_TILED_WARPS", "8") ? 8 : 4; }
+// Returns the forced W, or 0 for the layout's default.
+inline int forced_tiled_warps() {
+  if (env_is("CROSSDEPTH_OPS_CUDA_TILED_WARPS", "4")) return 4;
+  if (env_is("CROSSDEPTH_OPS_CUDA_TILED_WARPS", "8")) return 8;
+  return 0;
+}
 
 // Cells per strip S of the tiled kernels (forward and both backward passes; see Strip). A
 // block takes one strip, so S cells share one staged window: (S + 2r)(2r + 1) window cells
@@ -653,7 +671,7 @@ inline int tiled_heads_per_block(int64_t T, int64_t H, int64_t C, int64_t n_cell
 
 // The launch layout of the tiled kernels: S cells per strip, strips per grid row, strips in
 // all (blocks along x, plus one block for the tokens off the grid), G heads per block and W
-// warps per block.
+// warps per block, for the tiled forward or the backward passes (`kernel`: W differs).
 struct TiledLayout {
   int strip;
   int64_t strips_per_row;
@@ -662,10 +680,16 @@ struct TiledLayout {
   int warps;
 };
 
-inline TiledLayout tiled_layout(int64_t T, int64_t H, int64_t C, const WindowGeom& g) {
+inline TiledLayout tiled_layout(int64_t T, int64_t H, int64_t C, const WindowGeom& g,
+                                TiledKernel kernel) {
   TiledLayout l{};
-  l.warps = tiled_warps();
+  const int forced = forced_tiled_warps();
+  l.warps = forced != 0 ? forced : kernel == TiledKernel::kForward ? 8 : 4;
   l.strip = tiled_strip_cells(T, g, l.warps);
+  // Unforced, one-cell strips take 4 warps (see forced_tiled_warps). S = 1 with 8 warps is
+  // S = 1 with 4 too (4 warps allow fewer tokens per strip, and a forced or clamped S is the
+  // same for both), so only W and then G change.
+  if (forced == 0 && l.strip == 1) l.warps = 4;
   l.strips_per_row = (g.n_theta + l.strip - 1) / l.strip;
   l.n_strips = g.n_cells / g.n_theta * l.strips_per_row;
   l.heads = tiled_heads_per_block(T, H, C, g.n_cells, l.strip, l.warps);

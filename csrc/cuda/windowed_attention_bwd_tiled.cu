@@ -8,8 +8,8 @@
 // Returns dq, dk, dv (T, H, C) q.dtype; 0 for invalid tokens and tokens without candidates.
 //
 // Two launches of one tile kernel after D = rowsum(dO * O) (attention_delta), each with one
-// block of W warps per (strip of S cells, group of G heads; S, G, W as the tiled forward's,
-// tile::tiled_layout), each warp on one (16-row tile, head) unit, walking the strip's
+// block of W warps per (strip of S cells, group of G heads; tile::tiled_layout for the
+// backward: W = 4 unless forced, S and G by the tiled forward's rule for that W), each warp on one (16-row tile, head) unit, walking the strip's
 // window in chunks of 64 tokens staged in shared memory (tokens once for the G heads), like
 // the tiled forward (pairs masked by column and camera; a warp skips chunks without a pair):
 //   dQ pass:     rows = the strip's tokens as queries, chunk = window tokens as keys (K, V):
@@ -79,7 +79,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> attention_bwd_tiled(
     sd_q = SortedSide{img_s.data_ptr<int64_t>(), col_s.data_ptr<int>(), nullptr, nullptr};
     sd_kv = SortedSide{sd_q.img, sd_q.col, lse_s.data_ptr<float>(), delta_s.data_ptr<float>()};
   }
-  const TiledLayout layout = tiled_layout(q.size(0), q.size(1), q.size(2), g);
+  const TiledLayout layout =
+      tiled_layout(q.size(0), q.size(1), q.size(2), g, TiledKernel::kBackward);
   const auto pass = layout.warps == 8 ? launch_bwd_tiled_pass_w8 : launch_bwd_tiled_pass_w4;
   if (sorted) {
     sorted_gather(kc, vc, ord, img, cells, g.n_theta, none, none, ys1, ys2, img_s, col_s, none,

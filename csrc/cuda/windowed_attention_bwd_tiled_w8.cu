@@ -1,5 +1,5 @@
 // The tiled backward's kernels with eight warps per block (CROSSDEPTH_OPS_CUDA_TILED_WARPS=8;
-// tile::tiled_warps): their own translation unit, so they compile beside the four-warp ones
+// tile::tiled_layout): their own translation unit, so they compile beside the four-warp ones
 // (windowed_attention_bwd_tiled.cu, which has the design and the host code).
 #include "cuda/tiled_bwd.cuh"
 

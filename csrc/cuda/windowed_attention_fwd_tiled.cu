@@ -9,9 +9,9 @@
 //   n_theta, n_h, window (<= 31), exclude_same_image, scale: as in windowed_attention_fwd.
 // Returns out (T, H, C) q.dtype and lse (T, H) float32, as windowed_attention_fwd.
 //
-// Design (docs/backends.md "CUDA kernels"): one block of W warps (4; 8 on request) per (strip
-// of S cells of one row, group of G heads), S and G from the mean occupancy
-// (tile::tiled_layout). All queries of a strip share one window (the union of their cells'
+// Design (docs/backends.md "CUDA kernels"): one block of W warps (8; 4 for strips of one cell
+// or on request) per (strip of S cells of one row, group of G heads), S and G from the mean
+// occupancy (tile::tiled_layout). All queries of a strip share one window (the union of their cells'
 // windows), so the block walks its ranges of sorted positions (at most 2 per window row) once
 // per pass, in chunks of 64 keys: it stages the chunk's tokens once and their K and V rows
 // of the G heads in shared memory, and every warp takes one (16-query tile, head) unit (W
@@ -132,7 +132,7 @@ std::tuple<at::Tensor, at::Tensor> attention_fwd_tiled(
     sd.img = img_s.data_ptr<int64_t>();
     sd.col = col_s.data_ptr<int>();
   }
-  const TiledLayout layout = tiled_layout(T, H, C, g);
+  const TiledLayout layout = tiled_layout(T, H, C, g, TiledKernel::kForward);
   const FwdTiledArgs args{qc, ks, vs, cells, img, ord, offs, g, layout, sd, exclude_same_image,
                           scale, out, lse};
   if (layout.warps == 8) {
@@ -162,14 +162,17 @@ std::tuple<at::Tensor, at::Tensor> windowed_attention_fwd_tiled_cuda(
 }
 
 std::vector<int64_t> tiled_layout_cuda(int64_t T, int64_t H, int64_t C, int64_t n_theta,
-                                       int64_t n_h, int64_t window, int64_t n_frames) {
+                                       int64_t n_h, int64_t window, int64_t n_frames,
+                                       bool backward) {
   TORCH_CHECK(T >= 0 && H >= 1 && C >= 1 && n_theta >= 1 && n_h >= 1 && n_frames >= 1 &&
                   window >= 1 && window % 2 == 1,
               "tiled_layout: expected T >= 0, H, C, n_theta, n_h, n_frames >= 1 and an odd "
               "window >= 1, got T = ", T, ", H = ", H, ", C = ", C, ", n_theta = ", n_theta,
               ", n_h = ", n_h, ", window = ", window, ", n_frames = ", n_frames);
   const cuda::WindowGeom g{n_theta, n_h, (window - 1) / 2, n_frames * n_h * n_theta};
-  const cuda::tile::TiledLayout l = cuda::tile::tiled_layout(T, H, C, g);
+  const cuda::tile::TiledLayout l = cuda::tile::tiled_layout(
+      T, H, C, g,
+      backward ? cuda::tile::TiledKernel::kBackward : cuda::tile::TiledKernel::kForward);
   return {l.strip, l.heads, l.n_strips, l.warps};
 }
 

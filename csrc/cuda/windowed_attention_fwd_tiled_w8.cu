@@ -1,5 +1,5 @@
-// The tiled forward's kernels with eight warps per block (CROSSDEPTH_OPS_CUDA_TILED_WARPS=8;
-// tile::tiled_warps): their own translation unit, so they compile beside the four-warp ones
+// The tiled forward's kernels with eight warps per block (its default; tile::tiled_layout):
+// their own translation unit, so they compile beside the four-warp ones
 // (windowed_attention_fwd_tiled.cu, which has the design and the host code).
 #include "cuda/tiled_fwd.cuh"
 
