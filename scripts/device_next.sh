@@ -13,18 +13,20 @@
 #   bash scripts/device_next.sh warps-tiny   # under 3 min: 4x timing, forced W, 35 s of tests
 #   bash scripts/device_next.sh verify   # ~5 min: the CUDA tests (pending first) for 130 s,
 #                                        #   memcheck, then 4x/1M timing of the forward's W
+#   bash scripts/device_next.sh all-tests  # ~9.5 min: build, then every CUDA test in one pytest
+#                                        #   run (no pending order, no sanitizers; H200: 392 s)
 # Each builds (sm_90); the test sizes run the CUDA tests with the sanitizers beside them, the
 # ones listed in scripts/gpu_tests_pending.txt (when it exists: never run on a GPU) first,
 # then the rest in file order; report and goals run the benchmark report. Files come back
 # through scripts/device_call.sh ($OUT/all.tar.gz, summaries).
-# Pick the size from `status`'s budget_left_s: full (timeout_s 600) from 800 s, medium
-# (timeout_s 450) from 620 s, warps (timeout_s 400) from 560 s, short (timeout_s 300) from
-# 460 s, verify (timeout_s 340) from 450 s, warps-short (timeout_s 320) from 440 s, goals
+# Pick the size from `status`'s budget_left_s: full or all-tests (timeout_s 600) from 800 s,
+# medium (timeout_s 450) from 620 s, warps (timeout_s 400) from 560 s, short (timeout_s 300)
+# from 460 s, verify (timeout_s 340) from 450 s, warps-short (timeout_s 320) from 440 s, goals
 # (timeout_s 260) from 400 s, tiny (timeout_s 230) or warps-tiny (timeout_s 170) from 360 s;
 # below 360 s make no call (it is refused as too little time and still charged). A failed
 # start costs about 180 s (H100, then H200), so one failing from under 540 s ends the
 # session's device time. benchmarks/notes_cuda.md records each call and its cost.
-# PATCHES (space-separated patch files, e.g. scripts/patches/w8-forward-default.patch) are
+# PATCHES (space-separated patch files under scripts/patches/, none at present) are
 # applied to this copy of the tree first (scripts/apply_patches.sh), so the build, the test
 # ids and the pending list are the patched tree's (on the device its copy; locally, yours).
 set -uo pipefail
@@ -34,7 +36,7 @@ pending=scripts/gpu_tests_pending.txt
 all_tests="tests/test_cuda_random.py tests/test_cuda_backend.py"
 first=build
 after=
-# cuda_timing.py's forced-warps variants (tiled_w4 exists with w8-forward-default.patch)
+# cuda_timing.py's forced-warps variants (W = 4 and 8 forced; the default takes 8 for 4x, 4 for 1M)
 warps_variants=tiled_w4,tiled_w8,tiled_w8_s2,tiled_w8_s4
 case $size in
     full)
@@ -92,13 +94,21 @@ case $size in
         export BENCH_ARGS="--configs paper,4x --methods ours[cuda],sdpa_dense,sdpa_dense_auto,flex_exact --budget-s 100"
         after=bench
         ;;
+    all-tests)
+        limit=570
+        export T_BUILD=100 T_TEST=455
+        after=all-tests
+        ;;
     *)
-        echo "usage: device_next.sh full|medium|warps|warps-short|warps-tiny|verify|short|tiny|report|goals"; exit 2 ;;
+        echo "usage: device_next.sh full|medium|warps|warps-short|warps-tiny|verify|short|tiny|report|goals|all-tests"; exit 2 ;;
 esac
 # shellcheck disable=SC2086
 bash scripts/apply_patches.sh ${PATCHES:-} || exit 1
 if [ "$after" = bench ]; then  # the report sizes: build, then the report, no tests
     exec bash scripts/device_call.sh "$limit" bash scripts/device_run.sh build bench
+fi
+if [ "$after" = all-tests ]; then  # build, then device_run.sh's default test paths in one run
+    exec bash scripts/device_call.sh "$limit" bash scripts/device_run.sh build test
 fi
 
 # Every test id of $all_tests (collected without the extension: the ids do not depend on it):
