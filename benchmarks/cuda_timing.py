@@ -64,8 +64,8 @@ def bench(fn: Callable[[], object], iters: int = 200, warm: int = 20) -> float:
 # "tiled_s<S>" the tiled kernels with strips of S cells (CROSSDEPTH_OPS_CUDA_TILED_STRIP=S;
 # "tiled" is the automatic width); "tiled_w4" / "tiled_w8*" with four / eight warps per block
 # (CROSSDEPTH_OPS_CUDA_TILED_WARPS; "tiled_w4" only in the forward, where it can differ from
-# "tiled": ONLY_IN). CUDA_TIMING_VARIANTS (comma-separated
-# names) times a subset; "warp" and "tiled" always run (the relative differences compare them).
+# "tiled": ONLY_IN). CUDA_TIMING_VARIANTS (comma-separated names) times a subset; "warp" and
+# "tiled" always run (the relative differences compare them).
 ALL_VARIANTS = {
     "warp": {},
     "warp_narrow": {"CROSSDEPTH_OPS_CUDA_LANES": "narrow"},

@@ -24,9 +24,10 @@ namespace crossdepth_ops {
 namespace cuda {
 namespace tile {
 
-// Warps per block W of the tiled kernels: 8 for the forward, 4 for the backward passes, either
-// on request (tiled_layout). The kernels take W, the block-wide helpers below its thread
-// count, as a template argument; kTileWarps is the reference W of the register budget.
+// Warps per block W of the tiled kernels: 8 for the forward where its strips hold several
+// cells (else 4), 4 for the backward passes, either on request (tiled_layout). The kernels
+// take W, the block-wide helpers below its thread count, as a template argument; kTileWarps
+// is the reference W of the register budget.
 constexpr int kTileWarps = 4;
 // Blocks per SM the tiled forward's registers are budgeted for: 4 (up to 128 registers) for
 // C <= 48, 3 (up to 170) for C <= 96, 2 above. At C = 48, 128 registers spill 8-12 bytes in

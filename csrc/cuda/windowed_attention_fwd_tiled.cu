@@ -9,21 +9,20 @@
 //   n_theta, n_h, window (<= 31), exclude_same_image, scale: as in windowed_attention_fwd.
 // Returns out (T, H, C) q.dtype and lse (T, H) float32, as windowed_attention_fwd.
 //
-// Design (docs/backends.md "CUDA kernels"): one block of W warps (8; 4 for strips of one cell
-// or on request) per (strip of S cells of one row, group of G heads), S and G from the mean
-// occupancy (tile::tiled_layout). All queries of a strip share one window (the union of their cells'
-// windows), so the block walks its ranges of sorted positions (at most 2 per window row) once
-// per pass, in chunks of 64 keys: it stages the chunk's tokens once and their K and V rows
-// of the G heads in shared memory, and every warp takes one (16-query tile, head) unit (W
-// units at a time) and computes the scores of those queries against the
-// chunk with mma.sync m16n8k16 (fp32 accumulation), masks per query the keys outside its own
-// cell's window (by column) and of its own camera (a warp skips a chunk without a candidate
-// for any of its rows), runs the online softmax in registers (exp2 domain) and
-// accumulates P V, again on tensor cores (P rounded to the input dtype, as flash attention
-// does). Nothing is materialised beyond one chunk of K/V in shared memory. Tokens with an
-// invalid cell (sorted past offsets[n_cells]) get out = 0 and lse = -inf from one extra
-// block per head group. Fixed chunk order and fixed reductions: bit-identical run to run.
-// The kernel is in cuda/tiled_fwd.cuh (one translation unit per warps per block).
+// Design (docs/backends.md "CUDA kernels"): one block of W warps (8; 4 for strips of one cell or on
+// request) per (strip of S cells of one row, group of G heads), S and G from the mean occupancy
+// (tile::tiled_layout). All queries of a strip share one window (the union of their cells'
+// windows), so the block walks its ranges of sorted positions (at most 2 per window row) once per
+// pass, in chunks of 64 keys: it stages the chunk's tokens once and their K and V rows of the G
+// heads in shared memory, and every warp takes one (16-query tile, head) unit (W units at a time)
+// and computes the scores of those queries against the chunk with mma.sync m16n8k16 (fp32
+// accumulation), masks per query the keys outside its own cell's window (by column) and of its own
+// camera (a warp skips a chunk without a candidate for any of its rows), runs the online softmax in
+// registers (exp2 domain) and accumulates P V, again on tensor cores (P rounded to the input dtype,
+// as flash attention does). Nothing is materialised beyond one chunk of K/V in shared memory.
+// Tokens with an invalid cell (sorted past offsets[n_cells]) get out = 0 and lse = -inf from one
+// extra block per head group. Fixed chunk order and fixed reductions: bit-identical run to run. The
+// kernel is in cuda/tiled_fwd.cuh (one translation unit per warps per block).
 #include <ATen/ATen.h>
 #include <ATen/Dispatch.h>
 #include <c10/cuda/CUDAGuard.h>
