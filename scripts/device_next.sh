@@ -15,17 +15,22 @@
 #                                        #   memcheck, then 4x/1M timing of the forward's W
 #   bash scripts/device_next.sh all-tests  # ~9.5 min: build, then every CUDA test in one pytest
 #                                        #   run (no pending order, no sanitizers; H200: 392 s)
+#   bash scripts/device_next.sh profile-4x  # ~5 min: build, torch.profiler per-kernel times at
+#                                        #   4x, then ncu on the 4x backward kernels
+#                                        #   (auto: the warp kernel; CROSSDEPTH_OPS_CUDA_BWD=tiled
+#                                        #   in the environment profiles the tiled passes)
 # Each builds (sm_90); the test sizes run the CUDA tests with the sanitizers beside them, the
 # ones listed in scripts/gpu_tests_pending.txt (when it exists: never run on a GPU) first,
 # then the rest in file order; report and goals run the benchmark report. Files come back
 # through scripts/device_call.sh ($OUT/all.tar.gz, summaries).
 # Pick the size from `status`'s budget_left_s: full or all-tests (timeout_s 600) from 800 s,
 # medium (timeout_s 450) from 620 s, warps (timeout_s 400) from 560 s, short (timeout_s 300)
-# from 460 s, verify (timeout_s 340) from 450 s, warps-short (timeout_s 320) from 440 s, goals
-# (timeout_s 260) from 400 s, tiny (timeout_s 230) or warps-tiny (timeout_s 170) from 360 s;
-# below 360 s make no call (it is refused as too little time and still charged). A failed
-# start costs about 180 s (H100, then H200), so one failing from under 540 s ends the
-# session's device time. benchmarks/notes_cuda.md records each call and its cost.
+# from 460 s, verify (timeout_s 340) from 450 s, warps-short or profile-4x (timeout_s 320)
+# from 440 s, goals (timeout_s 260) from 400 s, tiny (timeout_s 230) or warps-tiny
+# (timeout_s 170) from 360 s; below 360 s make no call (it is refused as too little time and
+# still charged). A failed start costs about 180 s (H100, then H200), so one failing from
+# under 540 s ends the session's device time. benchmarks/notes_cuda.md records each call and
+# its cost.
 # PATCHES (space-separated patch files under scripts/patches/, none at present) are
 # applied to this copy of the tree first (scripts/apply_patches.sh), so the build, the test
 # ids and the pending list are the patched tree's (on the device its copy; locally, yours).
@@ -94,13 +99,19 @@ case $size in
         export BENCH_ARGS="--configs paper,4x --methods ours[cuda],sdpa_dense,sdpa_dense_auto,flex_exact --budget-s 100"
         after=bench
         ;;
+    profile-4x)
+        limit=290
+        export T_BUILD=100 T_PROFILE=60 T_NCU=100 PROFILE_ARGS="--configs 4x"
+        export NCU_CONFIGS=4x NCU_KERNELS=attention_bwd
+        after=profile
+        ;;
     all-tests)
         limit=570
         export T_BUILD=100 T_TEST=455
         after=all-tests
         ;;
     *)
-        echo "usage: device_next.sh full|medium|warps|warps-short|warps-tiny|verify|short|tiny|report|goals|all-tests"; exit 2 ;;
+        echo "usage: device_next.sh full|medium|warps|warps-short|warps-tiny|verify|short|tiny|report|goals|all-tests|profile-4x"; exit 2 ;;
 esac
 # shellcheck disable=SC2086
 bash scripts/apply_patches.sh ${PATCHES:-} || exit 1
@@ -109,6 +120,9 @@ if [ "$after" = bench ]; then  # the report sizes: build, then the report, no te
 fi
 if [ "$after" = all-tests ]; then  # build, then device_run.sh's default test paths in one run
     exec bash scripts/device_call.sh "$limit" bash scripts/device_run.sh build test
+fi
+if [ "$after" = profile ]; then  # build, then the profile stage (profile_cuda.py, ncu)
+    exec bash scripts/device_call.sh "$limit" bash scripts/device_run.sh build profile
 fi
 
 # Every test id of $all_tests (collected without the extension: the ids do not depend on it):

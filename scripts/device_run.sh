@@ -10,6 +10,9 @@
 #   BENCH_ARGS  extra arguments of benchmarks.report (e.g. --configs paper,4x)
 #   BENCH2_ARGS  arguments of a second report run after the first (into $OUT/run/report2)
 #   SAN_TOOLS  compute-sanitizer tools (default: memcheck racecheck)
+#   PROFILE_ARGS  extra arguments of scripts/profile_cuda.py (e.g. --configs 4x)
+#   NCU_CONFIGS, NCU_KERNELS  the profile stage's ncu configs (default: paper 1M) and kernel-name
+#              regex (default: attention_(fwd|bwd))
 #   T_BUILD, T_TEST, T_SANITIZE, T_TIMING, T_BENCH, T_MODEL  per-stage time limits [s]
 # Files: $OUT/device_run.tar.gz (all logs, JSON, plots) and $OUT/summary.txt.
 set -uo pipefail
@@ -80,11 +83,11 @@ if has timing; then
     pack
 fi
 if has profile; then
-    timeout "${T_PROFILE:-120}" $PY scripts/profile_cuda.py --out "$LOG" > "$LOG/profile.log" 2>&1
+    timeout "${T_PROFILE:-120}" $PY scripts/profile_cuda.py --out "$LOG" ${PROFILE_ARGS:-} > "$LOG/profile.log" 2>&1
     summary "profile rc=$?"
     grep -E "^== |attention|radix|Onesweep|kernel" "$LOG/profile.log" | cut -c1-200 | head -60
     if command -v ncu > /dev/null; then
-        for cfg in paper 1M; do
+        for cfg in ${NCU_CONFIGS:-paper 1M}; do
             timeout "${T_NCU:-90}" ncu --kernel-name "regex:${NCU_KERNELS:-attention_(fwd|bwd)}" \
                 --launch-skip 2 --launch-count 2 --section SpeedOfLight --section Occupancy \
                 --section LaunchStats --section WarpStateStats --section MemoryWorkloadAnalysis \
