@@ -88,6 +88,12 @@ VARIANTS = {
 }
 
 
+def _timed_in(name: str, pass_: str, narrow: bool) -> bool:
+    """Whether variant `name` is timed in `pass_` ("fwd" or "bwd"): warp_narrow only with
+    `narrow`, the ONLY_IN variants only in their pass."""
+    return (name != "warp_narrow" or narrow) and ONLY_IN.get(name, pass_) == pass_
+
+
 @contextlib.contextmanager
 def env_set(env: dict[str, str]) -> Iterator[None]:
     """The environment variables `env` set inside the block, restored after."""
@@ -109,7 +115,7 @@ def time_fwd_kernels(q, k, v, geo, iters: int, narrow: bool = True) -> dict:
     r = {}
     outs = {}
     for name, env in VARIANTS.items():
-        if (name == "warp_narrow" and not narrow) or ONLY_IN.get(name, "fwd") != "fwd":
+        if not _timed_in(name, "fwd", narrow):
             continue
         algo = name.split("_")[0]
         with env_set({"CROSSDEPTH_OPS_CUDA_FWD": algo, **env}):
@@ -129,7 +135,7 @@ def time_bwd_kernels(q, k, v, geo, iters: int, narrow: bool = True) -> dict:
     go = torch.randn_like(q)
     r, grads = {}, {}
     for name, env in VARIANTS.items():
-        if (name == "warp_narrow" and not narrow) or ONLY_IN.get(name, "bwd") != "bwd":
+        if not _timed_in(name, "bwd", narrow):
             continue
         algo = name.split("_")[0]
         with env_set({"CROSSDEPTH_OPS_CUDA_BWD": algo, **env}):

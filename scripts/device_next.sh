@@ -41,6 +41,7 @@ pending=scripts/gpu_tests_pending.txt
 all_tests="tests/test_cuda_random.py tests/test_cuda_backend.py"
 first=build
 after=
+direct=  # the sizes without test ids: device_run.sh's stages, run as they are
 # cuda_timing.py's forced-warps variants (W = 4 and 8 forced; the default takes 8 for 4x, 4 for 1M)
 warps_variants=tiled_w4,tiled_w8,tiled_w8_s2,tiled_w8_s4
 case $size in
@@ -91,38 +92,33 @@ case $size in
     report)
         limit=560
         export T_BUILD=120 T_BENCH=420 BENCH_ARGS="--configs paper,4x"
-        after=bench
+        direct="build bench"
         ;;
     goals)
         limit=240
         export T_BUILD=105 T_BENCH=125
         export BENCH_ARGS="--configs paper,4x --methods ours[cuda],sdpa_dense,sdpa_dense_auto,flex_exact --budget-s 100"
-        after=bench
+        direct="build bench"
         ;;
     profile-4x)
         limit=290
         export T_BUILD=100 T_PROFILE=60 T_NCU=100 PROFILE_ARGS="--configs 4x"
         export NCU_CONFIGS=4x NCU_KERNELS=attention_bwd
-        after=profile
+        direct="build profile"
         ;;
     all-tests)
         limit=570
         export T_BUILD=100 T_TEST=455
-        after=all-tests
+        direct="build test"  # no TESTS: device_run.sh's default test paths
         ;;
     *)
         echo "usage: device_next.sh full|medium|warps|warps-short|warps-tiny|verify|short|tiny|report|goals|all-tests|profile-4x"; exit 2 ;;
 esac
 # shellcheck disable=SC2086
 bash scripts/apply_patches.sh ${PATCHES:-} || exit 1
-if [ "$after" = bench ]; then  # the report sizes: build, then the report, no tests
-    exec bash scripts/device_call.sh "$limit" bash scripts/device_run.sh build bench
-fi
-if [ "$after" = all-tests ]; then  # build, then device_run.sh's default test paths in one run
-    exec bash scripts/device_call.sh "$limit" bash scripts/device_run.sh build test
-fi
-if [ "$after" = profile ]; then  # build, then the profile stage (profile_cuda.py, ncu)
-    exec bash scripts/device_call.sh "$limit" bash scripts/device_run.sh build profile
+if [ -n "$direct" ]; then  # report, goals, profile-4x, all-tests
+    # shellcheck disable=SC2086
+    exec bash scripts/device_call.sh "$limit" bash scripts/device_run.sh $direct
 fi
 
 # Every test id of $all_tests (collected without the extension: the ids do not depend on it):
