@@ -52,9 +52,26 @@ __device__ __forceinline__ uint32_t pack2(float lo, float hi, c10::Half*) {
   return *reinterpret_cast<const uint32_t*>(&p);
 }
 
-// Two 16-bit values (raw bits) packed into one register, lo in the low half.
-__device__ __forceinline__ uint32_t pack_bits(uint16_t lo, uint16_t hi) {
-  return static_cast<uint32_t>(lo) | (static_cast<uint32_t>(hi) << 16);
+// Four 8x8 matrices of 16-bit elements from shared memory, one instruction (ldmatrix, sm_75+):
+// lanes 8j .. 8j + 7 give the 16-byte-aligned row addresses of matrix j, and r[j] receives
+// matrix j's elements (row gid, columns 2 tig, 2 tig + 1), or with Trans (row 2 tig and
+// 2 tig + 1, column gid), lo in the low half: the fragments of mma_16816's A and B operands.
+template <bool Trans>
+__device__ __forceinline__ void ldmatrix_x4(uint32_t (&r)[4], const void* row) {
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 750
+  const auto addr = static_cast<uint32_t>(__cvta_generic_to_shared(row));
+  if constexpr (Trans) {
+    asm volatile("ldmatrix.sync.aligned.m8n8.x4.trans.shared.b16 {%0,%1,%2,%3}, [%4];\n"
+                 : "=r"(r[0]), "=r"(r[1]), "=r"(r[2]), "=r"(r[3])
+                 : "r"(addr));
+  } else {
+    asm volatile("ldmatrix.sync.aligned.m8n8.x4.shared.b16 {%0,%1,%2,%3}, [%4];\n"
+                 : "=r"(r[0]), "=r"(r[1]), "=r"(r[2]), "=r"(r[3])
+                 : "r"(addr));
+  }
+#else
+  __trap();
+#endif
 }
 
 // d += a * b on tensor cores: A 16x16 (row), B 16x8 (col), D 16x8 float32; TYPE is the PTX
@@ -403,44 +420,60 @@ __device__ __forceinline__ void stage_chunk_rows(const int64_t* sTok,
 }
 
 // d[nt] = A sY^T: the 16 rows' products with the chunk's 64 staged rows (8 n-tiles of 8).
+// B of n-tile nt, k-step ks is rows nt * 8 .. + 7, channels ks * 16 .. + 15 of sY as stored:
+// one ldmatrix_x4 per (n-tile pair, k-step) gives both n-tiles' fragments (matrix j: n-tile
+// nt + j / 2, channels + 8 (j & 1)); the kLd<C> stride keeps its eight rows conflict-free.
 template <typename scalar_t, int C>
 __device__ __forceinline__ void mma_rows_t(const uint32_t (&a)[C / 16][4],
                                            const scalar_t* sY, int gid, int tig,
                                            float (&d)[kKeyChunk / 8][4]) {
+  const int lane = gid * 4 + tig;
+  const int j = lane >> 3;
+  // this lane's row address: row (j >> 1) * 8 + (lane & 7) of the n-tile pair, half j & 1
+  const scalar_t* const row = sY + ((j >> 1) * 8 + (lane & 7)) * kLd<C> + (j & 1) * 8;
 #pragma unroll
-  for (int nt = 0; nt < kKeyChunk / 8; ++nt) {
+  for (int nt = 0; nt < kKeyChunk / 8; nt += 2) {
 #pragma unroll
-    for (int e = 0; e < 4; ++e) d[nt][e] = 0.0f;
+    for (int e = 0; e < 4; ++e) d[nt][e] = d[nt + 1][e] = 0.0f;
 #pragma unroll
     for (int ks = 0; ks < C / 16; ++ks) {
-      const scalar_t* yr = sY + (nt * 8 + gid) * kLd<C> + ks * 16 + 2 * tig;
-      const uint32_t b[2] = {*reinterpret_cast<const uint32_t*>(yr),
-                             *reinterpret_cast<const uint32_t*>(yr + 8)};
-      mma_16816(d[nt], a[ks], b, static_cast<scalar_t*>(nullptr));
+      uint32_t r[4];
+      ldmatrix_x4<false>(r, row + nt * 8 * kLd<C> + ks * 16);
+      const uint32_t b0[2] = {r[0], r[1]}, b1[2] = {r[2], r[3]};
+      mma_16816(d[nt], a[ks], b0, static_cast<scalar_t*>(nullptr));
+      mma_16816(d[nt + 1], a[ks], b1, static_cast<scalar_t*>(nullptr));
     }
   }
 }
 
 // acc += P sY: P the chunk's score tiles (D layout, rounded to scalar_t: tiles 2kk, 2kk + 1 are
-// the A fragment of chunk rows 16kk .. 16kk + 15), sY the staged (64, C) rows.
+// the A fragment of chunk rows 16kk .. 16kk + 15), sY the staged (64, C) rows. B of k-step kk,
+// n-tile nt is sY's rows 16kk .. + 15, channels nt * 8 .. + 7, transposed: one transposing
+// ldmatrix_x4 per (k-step, n-tile pair) (matrix j: rows + 8 (j & 1), n-tile nt + j / 2).
 template <typename scalar_t, int C>
 __device__ __forceinline__ void mma_p_rows(const float (&p)[kKeyChunk / 8][4],
                                            const scalar_t* sY, int gid, int tig,
                                            float (&acc)[C / 8][4]) {
+  static_assert(C % 16 == 0, "n-tiles in pairs");
   constexpr int LD = kLd<C>;
   scalar_t* const tag = nullptr;  // selects the pack2 / mma_16816 overload
+  const int lane = gid * 4 + tig;
+  const int j = lane >> 3;
+  // this lane's row address: key row (j & 1) * 8 + (lane & 7) of the k-step, n-tile j >> 1
+  const scalar_t* const row = sY + ((j & 1) * 8 + (lane & 7)) * LD + (j >> 1) * 8;
 #pragma unroll
   for (int kk = 0; kk < kKeyChunk / 16; ++kk) {
     const uint32_t pa[4] = {pack2(p[2 * kk][0], p[2 * kk][1], tag),
                             pack2(p[2 * kk][2], p[2 * kk][3], tag),
                             pack2(p[2 * kk + 1][0], p[2 * kk + 1][1], tag),
                             pack2(p[2 * kk + 1][2], p[2 * kk + 1][3], tag)};
-    const uint16_t* yr = reinterpret_cast<const uint16_t*>(sY) + (kk * 16 + 2 * tig) * LD + gid;
 #pragma unroll
-    for (int nt = 0; nt < C / 8; ++nt) {
-      const uint16_t* yc = yr + nt * 8;
-      const uint32_t b[2] = {pack_bits(yc[0], yc[LD]), pack_bits(yc[8 * LD], yc[9 * LD])};
-      mma_16816(acc[nt], pa, b, tag);
+    for (int nt = 0; nt < C / 8; nt += 2) {
+      uint32_t r[4];
+      ldmatrix_x4<true>(r, row + kk * 16 * LD + nt * 8);
+      const uint32_t b0[2] = {r[0], r[1]}, b1[2] = {r[2], r[3]};
+      mma_16816(acc[nt], pa, b0, tag);
+      mma_16816(acc[nt + 1], pa, b1, tag);
     }
   }
 }
