@@ -5,8 +5,8 @@
 #   bash scripts/device_next.sh short    # ~4.5 min: the CUDA tests, pending first, for 140 s
 #   bash scripts/device_next.sh tiny     # ~3 min: the CUDA tests, pending first, for 90 s
 #   bash scripts/device_next.sh report   # ~10 min: the benchmark report on paper and 4x
-#   bash scripts/device_next.sh goals    # ~4 min: the report's goal rows only (ours, dense SDPA,
-#                                        #   exact Flex) on paper and 4x
+#   bash scripts/device_next.sh goals    # ~4 min: the report's goal rows only (ours, dense SDPA
+#                                        #   as PyTorch picks it, exact Flex) on paper and 4x
 #   bash scripts/device_next.sh warps    # ~6 min: 4x/1M timing with the eight-warp tiled
 #                                        #   variants, then the CUDA tests (pending first) for 120 s
 #   bash scripts/device_next.sh warps-short  # ~5 min: as warps, tests for 60 s, memcheck only
@@ -96,8 +96,10 @@ case $size in
         ;;
     goals)
         limit=240
-        export T_BUILD=105 T_BENCH=125
-        export BENCH_ARGS="--configs paper,4x --methods ours[cuda],sdpa_dense,sdpa_dense_auto,flex_exact --budget-s 100"
+        # dense: PyTorch's own SDPA choice only (faster than flash-pinned at C = 48; with both,
+        # the 100 s budget ran out before the 4x auto row on an H200, 2026-12-21 21:55)
+        export T_BUILD=105 T_BENCH=135
+        export BENCH_ARGS="--configs paper,4x --methods ours[cuda],sdpa_dense_auto,flex_exact --budget-s 110"
         direct="build bench"
         ;;
     profile-4x)
