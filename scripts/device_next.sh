@@ -42,8 +42,9 @@ all_tests="tests/test_cuda_random.py tests/test_cuda_backend.py"
 first=build
 after=
 direct=  # the sizes without test ids: device_run.sh's stages, run as they are
-# cuda_timing.py's forced-warps variants (W = 4 and 8 forced; the default takes 8 for 4x, 4 for 1M)
-warps_variants=tiled_w4,tiled_w8,tiled_w8_s2,tiled_w8_s4
+# cuda_timing.py's forced-warps variants (W = 4 and 8 forced; the default takes 8 for 4x, 4 for 1M),
+# or TIMING_VARIANTS where set (cuda_timing.py's variant names, comma-separated)
+warps_variants=${TIMING_VARIANTS:-tiled_w4,tiled_w8,tiled_w8_s2,tiled_w8_s4}
 case $size in
     full)
         limit=560
