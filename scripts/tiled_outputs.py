@@ -1,7 +1,7 @@
 """Outputs of the cuda backend's attention kernels on a seeded rig, saved or compared bit for bit.
 
-    python scripts/tiled_outputs.py save FILE [--configs 2x,4x]
-    python scripts/tiled_outputs.py compare FILE_A FILE_B
+    PYTHONPATH=. python scripts/tiled_outputs.py save FILE [--configs 2x,4x]
+    PYTHONPATH=. python scripts/tiled_outputs.py compare FILE_A FILE_B
 
 For a kernel change that claims bit-identical results (the same fragment values, the same
 summation order): run ``save`` in the build before and in the build after (two trees, e.g.
@@ -15,16 +15,14 @@ largest absolute difference where not) and exits 1 on any difference.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 
 import torch
 
 import crossdepth_ops as cdo
+from benchmarks.cuda_timing import DIM, HEADS, N_H, N_THETA, WINDOW, env_set
 from crossdepth_ops.backends import cuda as kernels
 from crossdepth_ops.rigs import make_rig
-
-N_THETA, N_H, WINDOW, HEADS, DIM = 360, 128, 5, 8, 48
 
 
 def outputs(config: str) -> dict[str, torch.Tensor]:
@@ -41,19 +39,22 @@ def outputs(config: str) -> dict[str, torch.Tensor]:
            DIM**-0.5)
     res: dict[str, torch.Tensor] = {}
     for algo in ("warp", "tiled"):
-        os.environ["CROSSDEPTH_OPS_CUDA_FWD"] = algo
-        out, lse = kernels.windowed_attention_fwd(q, k, v, *geo)
+        with env_set({"CROSSDEPTH_OPS_CUDA_FWD": algo}):
+            out, lse = kernels.windowed_attention_fwd(q, k, v, *geo)
         res[f"{config}/fwd_{algo}/out"], res[f"{config}/fwd_{algo}/lse"] = out, lse
-    os.environ["CROSSDEPTH_OPS_CUDA_FWD"] = "warp"
-    out, lse = kernels.windowed_attention_fwd(q, k, v, *geo)
+    out, lse = res[f"{config}/fwd_warp/out"], res[f"{config}/fwd_warp/lse"]
     for algo in ("warp", "tiled"):
-        os.environ["CROSSDEPTH_OPS_CUDA_BWD"] = algo
-        grads = kernels.windowed_attention_bwd(go, q, k, v, out, lse, *geo)
+        with env_set({"CROSSDEPTH_OPS_CUDA_BWD": algo}):
+            grads = kernels.windowed_attention_bwd(go, q, k, v, out, lse, *geo)
         for name, t in zip(("dq", "dk", "dv"), grads, strict=True):
             res[f"{config}/bwd_{algo}/{name}"] = t
-    for key in ("CROSSDEPTH_OPS_CUDA_FWD", "CROSSDEPTH_OPS_CUDA_BWD"):
-        os.environ.pop(key, None)
     return {key: t.cpu() for key, t in res.items()}
+
+
+def _bits(t: torch.Tensor) -> torch.Tensor:
+    """t's bit patterns as integers of its element size (so -0.0 != 0.0 and NaNs compare)."""
+    ints = {1: torch.uint8, 2: torch.int16, 4: torch.int32, 8: torch.int64}
+    return t.contiguous().view(ints[t.element_size()])
 
 
 def compare(file_a: str, file_b: str) -> int:
@@ -65,10 +66,8 @@ def compare(file_a: str, file_b: str) -> int:
             print(f"{key}: only in {'A' if key in a else 'B'}")
             bad += 1
             continue
-        same = a[key].shape == b[key].shape and torch.equal(
-            a[key].view(torch.int16) if a[key].dtype == torch.bfloat16 else a[key],
-            b[key].view(torch.int16) if b[key].dtype == torch.bfloat16 else b[key],
-        )
+        same = (a[key].shape == b[key].shape and a[key].dtype == b[key].dtype
+                and torch.equal(_bits(a[key]), _bits(b[key])))
         if same:
             print(f"{key}: bit-identical")
         else:
