@@ -17,7 +17,10 @@ with the warps per block forced (the tiled forward takes 8, or 4 where its strip
 cell, and the backward 4 by default): the forward with four (``fwd_tiled_w4_ms``;
 CROSSDEPTH_OPS_CUDA_TILED_WARPS=4), both with eight (``*_tiled_w8_ms``, their own automatic
 layout), and with eight and strips of 2 and 4 cells (``*_tiled_w8_s2_ms``,
-``*_tiled_w8_s4_ms``; CROSSDEPTH_OPS_CUDA_TILED_WARPS=8).
+``*_tiled_w8_s4_ms``; CROSSDEPTH_OPS_CUDA_TILED_WARPS=8), and the tiled kernels with their staging
+pipelined (``*_tiled_pipe_ms``, with G = 4 forced ``*_tiled_pipe_h4_ms``, the forward with
+W = 4 forced ``fwd_tiled_pipe_w4_ms``; CROSSDEPTH_OPS_CUDA_TILED_PIPE=1) and with none
+(``*_tiled_plain_ms``; =0: the default pipelines the backward and the forward where S = 1).
 CUDA_TIMING_CONFIGS and CUDA_TIMING_VARIANTS pick subsets.
 At 1M only the attention kernels are timed. The JSON is rewritten after every config.
 """
@@ -64,8 +67,12 @@ def bench(fn: Callable[[], object], iters: int = 200, warm: int = 20) -> float:
 # "tiled_s<S>" the tiled kernels with strips of S cells (CROSSDEPTH_OPS_CUDA_TILED_STRIP=S;
 # "tiled" is the automatic width); "tiled_w4" / "tiled_w8*" with four / eight warps per block
 # (CROSSDEPTH_OPS_CUDA_TILED_WARPS; "tiled_w4" only in the forward, where it can differ from
-# "tiled": ONLY_IN). CUDA_TIMING_VARIANTS (comma-separated names) times a subset; "warp" and
-# "tiled" always run (the relative differences compare them).
+# "tiled": ONLY_IN); "tiled_pipe*" the tiled kernels with their staging pipelined
+# everywhere (CROSSDEPTH_OPS_CUDA_TILED_PIPE=1: their own layouts, G = 4 forced, and W = 4
+# forced in the forward only, the backward's default), "tiled_plain" nowhere (=0; by default
+# the backward passes and the forward where S = 1 pipeline it).
+# CUDA_TIMING_VARIANTS (comma-separated names) times a subset; "warp" and "tiled" always run
+# (the relative differences compare them).
 ALL_VARIANTS = {
     "warp": {},
     "warp_narrow": {"CROSSDEPTH_OPS_CUDA_LANES": "narrow"},
@@ -79,8 +86,14 @@ ALL_VARIANTS = {
     "tiled_w8": {"CROSSDEPTH_OPS_CUDA_TILED_WARPS": "8"},
     **{f"tiled_w8_s{s}": {"CROSSDEPTH_OPS_CUDA_TILED_WARPS": "8",
                           "CROSSDEPTH_OPS_CUDA_TILED_STRIP": str(s)} for s in (2, 4)},
+    "tiled_plain": {"CROSSDEPTH_OPS_CUDA_TILED_PIPE": "0"},
+    "tiled_pipe": {"CROSSDEPTH_OPS_CUDA_TILED_PIPE": "1"},
+    "tiled_pipe_h4": {"CROSSDEPTH_OPS_CUDA_TILED_PIPE": "1",
+                      "CROSSDEPTH_OPS_CUDA_TILED_HEADS": "4"},
+    "tiled_pipe_w4": {"CROSSDEPTH_OPS_CUDA_TILED_PIPE": "1",
+                      "CROSSDEPTH_OPS_CUDA_TILED_WARPS": "4"},
 }
-ONLY_IN = {"tiled_w4": "fwd"}
+ONLY_IN = {"tiled_w4": "fwd", "tiled_pipe_w4": "fwd"}
 _chosen = os.environ.get("CUDA_TIMING_VARIANTS")
 VARIANTS = {
     name: env for name, env in ALL_VARIANTS.items()

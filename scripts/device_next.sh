@@ -31,7 +31,7 @@
 # still charged). A failed start costs about 180 s (H100, then H200), so one failing from
 # under 540 s ends the session's device time. benchmarks/notes_cuda.md records each call and
 # its cost.
-# PATCHES (space-separated patch files under scripts/patches/: pipelined.patch) are
+# PATCHES (space-separated patch files under scripts/patches/; none waiting now) are
 # applied to this copy of the tree first (scripts/apply_patches.sh), so the build, the test
 # ids and the pending list are the patched tree's (on the device its copy; locally, yours).
 set -uo pipefail

@@ -6,7 +6,7 @@
 The workload is a small rig (a few hundred tokens over two frames, some invalid, a cell
 shared by many tokens) through cylinder_bin -> bucket_sort -> window_neighbors ->
 attention forward -> backward, for float32 and bfloat16, with and without a fixed h_range,
-and the tiled tensor-core forward and backward in bfloat16.
+and the tiled tensor-core forward and backward in bfloat16 (also pipelined).
 Exits non-zero when a tool reports an error.
 """
 
@@ -54,6 +54,8 @@ def run_ops() -> None:
         geo = (cell, image_id, order, offsets, n_theta, n_h, window, True, 0.2)
         ops = torch.ops.crossdepth_ops
         # strips of 1, 3 and 4 cells, in token and in sorted space, with 4 and 8 warps per block
+        # (plain staging: CROSSDEPTH_OPS_CUDA_TILED_PIPE=0; the pipelined kernels below)
+        os.environ["CROSSDEPTH_OPS_CUDA_TILED_PIPE"] = "0"
         for strip, sorted_space, warps in (("1", "0", "4"), ("3", "1", "4"), ("4", "0", "4"),
                                            ("4", "1", "4"), ("1", "0", "8"), ("4", "1", "8")):
             os.environ["CROSSDEPTH_OPS_CUDA_TILED_STRIP"] = strip
@@ -62,7 +64,17 @@ def run_ops() -> None:
             out, lse = ops.cuda_windowed_attention_fwd_tiled(q, k_, v, *geo)
             ops.cuda_windowed_attention_bwd_tiled(torch.randn_like(out), q, k_, v, out, lse,
                                                   *geo)
-        for name in ("STRIP", "SORTED", "WARPS"):
+        # the pipelined kernels (cp.async staging): layouts of 2 and 4 heads per block
+        os.environ["CROSSDEPTH_OPS_CUDA_TILED_SORTED"] = "0"
+        os.environ["CROSSDEPTH_OPS_CUDA_TILED_PIPE"] = "1"
+        for strip, warps, heads in (("1", "4", "auto"), ("4", "8", "auto"), ("4", "8", "4")):
+            os.environ["CROSSDEPTH_OPS_CUDA_TILED_STRIP"] = strip
+            os.environ["CROSSDEPTH_OPS_CUDA_TILED_WARPS"] = warps
+            os.environ["CROSSDEPTH_OPS_CUDA_TILED_HEADS"] = heads
+            out, lse = ops.cuda_windowed_attention_fwd_tiled(q, k_, v, *geo)
+            ops.cuda_windowed_attention_bwd_tiled(torch.randn_like(out), q, k_, v, out, lse,
+                                                  *geo)
+        for name in ("STRIP", "SORTED", "WARPS", "PIPE", "HEADS"):
             os.environ.pop(f"CROSSDEPTH_OPS_CUDA_TILED_{name}")
     torch.cuda.synchronize()
     print("crossdepth_ops sanitize workload: done")

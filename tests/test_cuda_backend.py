@@ -1065,9 +1065,10 @@ def test_tiled_layout_follows_mean_occupancy(monkeypatch, tokens, n_theta, n_h, 
     """Strip width S: the largest of 8, 4, 2 with at most 2 W tokens per strip on average
     (else 1), at most n_theta - 2r; heads per block G from the tiles per strip (8 heads,
     C = 48) and the warps per block W (unless forced: the forward's 8, or 4 where S = 1, and
-    the backward's 4)."""
+    the backward's 4), with the plain staging (CROSSDEPTH_OPS_CUDA_TILED_PIPE=0)."""
     op = _layout_op()
     monkeypatch.delenv("CROSSDEPTH_OPS_CUDA_TILED_HEADS", raising=False)
+    monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_PIPE", "0")
     for name, val in (("TILED_STRIP", env), ("TILED_WARPS", warps)):
         if val is None:
             monkeypatch.delenv(f"CROSSDEPTH_OPS_CUDA_{name}", raising=False)
@@ -1119,3 +1120,88 @@ def test_tiled_sorted_space_matches_token_space_on_rigs(monkeypatch, rig_grid, d
         monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_SORTED", sorted_space)
         results[sorted_space] = _tiled_fwd_bwd(fwd, bwd, q, k, v, go, rig_grid, scale)
     _assert_tiled_bit_equal(results["1"], results["0"], "sorted space differs from token space")
+
+
+# the pipelined staging of the tiled kernels (CROSSDEPTH_OPS_CUDA_TILED_PIPE=1, tile.cuh)
+@pytest.mark.parametrize(
+    ("n", "n_theta", "n_h", "window", "dim", "heads", "dtype", "strip"),
+    [
+        # 30 tokens per cell: windows of 9 cells hold 4-5 chunks, two tiles per cell
+        (3600, 40, 3, 5, 48, 8, torch.bfloat16, "1"),
+        # the 4x occupancy with strips of 8: windows of one or two chunks
+        (960, 60, 8, 5, 48, 8, torch.bfloat16, "8"),
+        # float16, C = 16, 32, 64, 128, partial head groups, windows of 3, clamped strips
+        (1500, 13, 3, 3, 32, 3, torch.float16, "1"),
+        (400, 30, 5, 5, 64, 5, torch.bfloat16, "4"),
+        (2000, 9, 1, 3, 16, 1, torch.float16, "1"),
+        (1200, 20, 4, 5, 128, 3, torch.bfloat16, "2"),
+    ],
+)
+def test_tiled_pipelined_bit_identical(monkeypatch, n, n_theta, n_h, window, dim, heads,
+                                       dtype, strip):
+    """The pipelined kernels stage the same chunks in the same order (the next chunk's rows
+    in flight through cp.async; heads per block capped at 2 unless forced): out and lse, and
+    dq, dk, dv of the tiled backward (C <= 64), bit-identical to the plain kernels, with four
+    and eight warps per block and a forced G."""
+    fwd = _tiled_or_skip()
+    bwd = _tiled_bwd_or_skip() if dim <= 64 else None
+    grid = _dense_grid(n, n_theta, n_h, window, n_images=3, seed=n + dim)
+    q, k, v = _qkv(grid.n_tokens, heads, dim, dtype, n)
+    go = torch.randn_like(q)
+    scale = dim**-0.5
+
+    def run() -> tuple[Tensor, ...]:
+        if bwd is None:
+            return fwd(q, k, v, *grid_args(grid), scale)
+        return _tiled_fwd_bwd(fwd, bwd, q, k, v, go, grid, scale)
+
+    monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_STRIP", strip)
+    monkeypatch.delenv("CROSSDEPTH_OPS_CUDA_TILED_SORTED", raising=False)
+    monkeypatch.delenv("CROSSDEPTH_OPS_CUDA_TILED_HEADS", raising=False)
+    monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_PIPE", "0")
+    want = run()
+    monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_PIPE", "1")
+    for warps, g_ in (("4", None), ("8", None), ("8", "4" if dim <= 64 else "2")):
+        monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_WARPS", warps)
+        if g_ is not None:
+            monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_HEADS", g_)
+        got = run()
+        for name, a, b in zip(_TILED_OUTPUTS, got, want, strict=False):
+            assert torch.equal(a, b), (
+                f"{name}: pipelined differs (W = {warps}, G = {g_ or 'auto'}, S = {strip})"
+            )
+
+
+@pytest.mark.parametrize(
+    ("pipe", "dim", "sorted_space", "heads", "strip", "backward", "expected"),
+    [
+        ("1", 48, "0", None, None, False, (8, 2, 45 * 128, 8)),  # G = 4 capped to 2
+        ("1", 128, "0", None, None, False, (8, 1, 45 * 128, 8)),  # C > 64: G = 1
+        ("1", 48, "0", "4", None, False, (8, 4, 45 * 128, 8)),  # a forced G stays
+        ("1", 48, "1", None, None, False, (8, 4, 45 * 128, 8)),  # sorted space: plain, G = 4
+        ("1", 48, "0", None, None, True, (4, 2, 90 * 128, 4)),  # the backward: G = 2 as well
+        # unset: the backward passes pipelined, the forward where S = 1 only
+        (None, 48, "0", None, None, True, (4, 2, 90 * 128, 4)),
+        (None, 48, "0", None, None, False, (8, 4, 45 * 128, 8)),  # S = 8: plain, G = 4
+        (None, 48, "0", None, "1", False, (1, 2, 360 * 128, 4)),  # S = 1: pipelined
+        (None, 48, "1", None, None, True, (4, 4, 90 * 128, 4)),  # sorted space: plain
+        ("0", 48, "0", None, None, True, (4, 4, 90 * 128, 4)),  # forced off
+        ("0", 48, "0", None, "1", False, (1, 4, 360 * 128, 4)),
+    ],
+)
+def test_tiled_pipelined_layout_caps_heads(monkeypatch, pipe, dim, sorted_space, heads,
+                                           strip, backward, expected):
+    """Pipelined (CROSSDEPTH_OPS_CUDA_TILED_PIPE=1, or unset for the backward passes and the
+    forward with one-cell strips) the tiled layouts at 4x (T = 92,160, 8 heads) take at most
+    2 heads per block (1 for C > 64) unless G is forced, so their two staged buffers fit where
+    one buffer of 4 heads did; sorted space and CROSSDEPTH_OPS_CUDA_TILED_PIPE=0 keep the
+    plain layout."""
+    op = _layout_op()
+    for name, val in (("TILED_STRIP", strip), ("TILED_HEADS", heads), ("TILED_PIPE", pipe)):
+        if val is None:
+            monkeypatch.delenv(f"CROSSDEPTH_OPS_CUDA_{name}", raising=False)
+        else:
+            monkeypatch.setenv(f"CROSSDEPTH_OPS_CUDA_{name}", val)
+    monkeypatch.delenv("CROSSDEPTH_OPS_CUDA_TILED_WARPS", raising=False)
+    monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_SORTED", sorted_space)
+    assert tuple(op(92_160, 8, dim, 360, 128, 5, 1, backward)) == expected

@@ -74,6 +74,33 @@ __device__ __forceinline__ void ldmatrix_x4(uint32_t (&r)[4], const void* row) {
 #endif
 }
 
+// 16 bytes from global to shared memory without passing through registers (cp.async, sm_80+):
+// where `ok` is false nothing is read and the 16 bytes are zero-filled (`src` must still be a
+// valid address). The copies of one thread form groups (cp_async_commit); cp_async_wait<N>
+// returns once at most N of its groups are in flight; a barrier after it makes the data
+// visible to the block.
+__device__ __forceinline__ void cp_async_16(void* dst, const void* src, bool ok) {
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
+  const auto addr = static_cast<uint32_t>(__cvta_generic_to_shared(dst));
+  asm volatile("cp.async.cg.shared.global [%0], [%1], 16, %2;\n"
+               :
+               : "r"(addr), "l"(src), "r"(ok ? 16 : 0));
+#else
+  __trap();
+#endif
+}
+__device__ __forceinline__ void cp_async_commit() {
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
+  asm volatile("cp.async.commit_group;\n" ::);
+#endif
+}
+template <int N>
+__device__ __forceinline__ void cp_async_wait() {
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
+  asm volatile("cp.async.wait_group %0;\n" ::"n"(N));
+#endif
+}
+
 // d += a * b on tensor cores: A 16x16 (row), B 16x8 (col), D 16x8 float32; TYPE is the PTX
 // type of A and B (bf16 or f16).
 #if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
@@ -393,8 +420,10 @@ __device__ __forceinline__ void stage_chunk_rows_sorted(int64_t k0, int64_t n_ke
 // The whole block: for heads h0 .. h0 + n_heads - 1 (n_heads <= G), rows (s * H + h) * C of y1
 // and y2 of the chunk's tokens sTok into sY1 and sY2, head-major ([G][kKeyChunk][kLd<C>]), as
 // 16-byte vectors; zeros past the window. One key's heads are adjacent in memory, so a key's
-// G * C elements load as one contiguous run.
-template <typename scalar_t, int C, int G, int kThreads>
+// G * C elements load as one contiguous run. Async: through cp.async (the same rows and zeros
+// into the same places), issued without waiting: the caller commits the group and waits
+// before its barrier.
+template <typename scalar_t, int C, int G, int kThreads, bool Async = false>
 __device__ __forceinline__ void stage_chunk_rows(const int64_t* sTok,
                                                  const scalar_t* __restrict__ y1,
                                                  const scalar_t* __restrict__ y2, int64_t H,
@@ -407,15 +436,50 @@ __device__ __forceinline__ void stage_chunk_rows(const int64_t* sTok,
     const int hh = (i % VPK) / VPR;
     const int vec = i % VPR;
     const int64_t s = sTok[key];
-    uint4 u1 = make_uint4(0u, 0u, 0u, 0u), u2 = make_uint4(0u, 0u, 0u, 0u);
-    if (s >= 0 && hh < n_heads) {
-      const int64_t base = (s * H + h0 + hh) * C + vec * 8;
-      u1 = *reinterpret_cast<const uint4*>(y1 + base);
-      u2 = *reinterpret_cast<const uint4*>(y2 + base);
-    }
+    const bool ok = s >= 0 && hh < n_heads;
     const int dst = (hh * kKeyChunk + key) * kLd<C> + vec * 8;
-    *reinterpret_cast<uint4*>(sY1 + dst) = u1;
-    *reinterpret_cast<uint4*>(sY2 + dst) = u2;
+    if constexpr (Async) {
+      const int64_t base = ok ? (s * H + h0 + hh) * C + vec * 8 : 0;
+      cp_async_16(sY1 + dst, y1 + base, ok);
+      cp_async_16(sY2 + dst, y2 + base, ok);
+    } else {
+      uint4 u1 = make_uint4(0u, 0u, 0u, 0u), u2 = make_uint4(0u, 0u, 0u, 0u);
+      if (ok) {
+        const int64_t base = (s * H + h0 + hh) * C + vec * 8;
+        u1 = *reinterpret_cast<const uint4*>(y1 + base);
+        u2 = *reinterpret_cast<const uint4*>(y2 + base);
+      }
+      *reinterpret_cast<uint4*>(sY1 + dst) = u1;
+      *reinterpret_cast<uint4*>(sY2 + dst) = u2;
+    }
+  }
+}
+
+// The pipelined chunk loop of the tiled kernels (tiled_pipelined), for the whole block:
+// tokens(c) stages chunk c's tokens (threads tid < kKeyChunk, into token buffer c % 3; none
+// past the last chunk), rows(c) issues and commits chunk c's rows through cp.async (into row
+// buffer c & 1), consume(c) runs chunk c's products. Chunk c + 1's rows are in flight while c
+// is consumed, c + 2's tokens are staged after it: two barriers per chunk. The first barrier
+// also waits for whatever the block consumed before (the previous pass's chunks).
+template <typename Tokens, typename Rows, typename Consume>
+__device__ __forceinline__ void for_each_chunk_pipelined(int64_t n_chunks, Tokens&& tokens,
+                                                         Rows&& rows, Consume&& consume) {
+  __syncthreads();
+  tokens(0);
+  tokens(1);
+  __syncthreads();
+  if (n_chunks > 0) rows(0);
+  for (int64_t c = 0; c < n_chunks; ++c) {
+    if (c > 0) __syncthreads();  // chunk c - 1 consumed, tokens of c + 1 staged
+    if (c + 1 < n_chunks) {
+      rows(c + 1);
+      cp_async_wait<1>();  // this thread's copies of chunk c have landed
+    } else {
+      cp_async_wait<0>();
+    }
+    __syncthreads();  // everyone's copies of chunk c are visible
+    consume(c);
+    tokens(c + 2);
   }
 }
 
@@ -612,13 +676,16 @@ constexpr size_t tiled_smem_bytes(int heads) {
   return static_cast<size_t>(2) * heads * kKeyChunk * kLd<C> * 2;  // 16-bit elements
 }
 
-// Lets `kernel` launch with `bytes` of dynamic shared memory: above the default 48 KB a kernel
-// must opt in, once per device (`done`: a bit per device, one variable per kernel; devices
-// past 63 opt in on every call).
+// Lets `kernel` launch with `bytes` of dynamic shared memory: where its static and dynamic
+// shared memory together pass the default 48 KB a kernel must opt in, once per device
+// (`done`: a bit per device, one variable per kernel; devices past 63 opt in on every call).
+// It opts in whatever `bytes` is, since its static arrays count against the same 48 KB (a
+// pipelined forward with 4 heads forced at C = 16 takes exactly 48 KB of dynamic memory
+// besides 4 KB of static arrays: refused at launch as an invalid argument without it).
 template <typename Kernel>
 inline void allow_dynamic_smem(Kernel kernel, size_t bytes, int device,
                                std::atomic<uint64_t>& done) {
-  if (bytes <= 48 * 1024) return;
+  if (bytes == 0) return;
   const uint64_t bit = device >= 0 && device < 64 ? uint64_t{1} << device : 0;
   if (bit != 0 && (done.load(std::memory_order_relaxed) & bit) != 0) return;
   C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize,
@@ -648,6 +715,26 @@ inline int forced_tiled_warps() {
   if (env_is("CROSSDEPTH_OPS_CUDA_TILED_WARPS", "4")) return 4;
   if (env_is("CROSSDEPTH_OPS_CUDA_TILED_WARPS", "8")) return 8;
   return 0;
+}
+
+// Whether a tiled kernel (the forward, or both backward passes) pipelines its staging: chunk
+// c + 1's rows load through cp.async into a second buffer while chunk c's products run, and
+// chunk c + 2's tokens are staged after them, so a chunk costs two barriers instead of three
+// and its gathers overlap the tensor-core work (ncu at 4x, H200: a third of the forward's
+// stall cycles were barriers and as many global loads). The same chunks in the same order:
+// results are bit-identical. By default on for the backward passes and for the forward where
+// its strips are one cell (S = 1, windows of many chunks), never in sorted space; measured on
+// an H200 (bf16, H = 8, C = 48, benchmarks/results/timing_cuda_nvidia-h200_2026-12-21_2316_
+// pipe.json, pipelined against plain): 1M backward 89.2 against 116.7 ms, 1M forward (S = 1)
+// 33.2 against 34.8 ms, 4x backward 2.72 against 2.73 ms, and the 4x forward (S = 8, one or
+// two chunks per window, G = 2 for the two buffers instead of 4) 0.97 against 0.89 ms, so
+// there it stays off. CROSSDEPTH_OPS_CUDA_TILED_PIPE=1 or 0 forces it on or off (read on
+// every call; sorted space stays unpipelined).
+inline bool tiled_sorted();
+inline bool tiled_pipelined(TiledKernel kernel, int strip) {
+  if (tiled_sorted() || env_is("CROSSDEPTH_OPS_CUDA_TILED_PIPE", "0")) return false;
+  if (env_is("CROSSDEPTH_OPS_CUDA_TILED_PIPE", "1")) return true;
+  return kernel == TiledKernel::kBackward || strip == 1;
 }
 
 // Cells per strip S of the tiled kernels (forward and both backward passes; see Strip). A
@@ -682,12 +769,13 @@ inline int tiled_strip_cells(int64_t T, const WindowGeom& g, int warps) {
 // block's W warps take (16-row tile, head) units; with G heads a strip of up to 16 W / G
 // tokens keeps all W warps busy and stages each chunk's tokens once for G heads instead of
 // once per head. G is set from the mean strip occupancy S T / n_cells (host values, no sync):
-// 4 when a strip's tokens fit W / 4 tiles, 2 for W / 2, else 1; no more than H needs, and at
-// most 2 for C > 64 (shared memory). The result does not depend on G (same chunks, same
+// 4 when a strip's tokens fit W / 4 tiles, 2 for W / 2, else 1; no more than H needs, at
+// most 2 for C > 64 (shared memory), and with `pipe` (tiled_pipelined) at most 2, 1 for
+// C > 64, unless forced. The result does not depend on G (same chunks, same
 // order, same arithmetic per row and head). CROSSDEPTH_OPS_CUDA_TILED_HEADS=1|2|4 forces one
 // (tests, benchmarks; read on every call).
 inline int tiled_heads_per_block(int64_t T, int64_t H, int64_t C, int64_t n_cells, int strip,
-                                 int warps) {
+                                 int warps, bool pipe) {
   int heads = 1;
   const char* env = std::getenv("CROSSDEPTH_OPS_CUDA_TILED_HEADS");
   if (env != nullptr && (std::strcmp(env, "1") == 0 || std::strcmp(env, "2") == 0 ||
@@ -698,6 +786,10 @@ inline int tiled_heads_per_block(int64_t T, int64_t H, int64_t C, int64_t n_cell
         (T * strip + n_cells * kRowsPerWarp - 1) / (n_cells * kRowsPerWarp);
     heads = tiles <= warps / 4 ? 4 : tiles <= warps / 2 ? 2 : 1;
     while (heads > 1 && heads / 2 >= H) heads /= 2;  // no block of mostly absent heads
+    // pipelined (two staged chunks in flight): at most 2 heads (1 for C > 64) keep a block's
+    // shared memory where one buffer of 4 (2) heads was
+    const int pipe_max = C > 64 ? 1 : 2;
+    if (pipe && heads > pipe_max) heads = pipe_max;
   }
   if (C > 64 && heads > 2) heads = 2;
   return heads;
@@ -712,6 +804,7 @@ struct TiledLayout {
   int64_t n_strips;
   int heads;
   int warps;
+  bool pipe;  // the staging pipelined (tiled_pipelined)
 };
 
 inline TiledLayout tiled_layout(int64_t T, int64_t H, int64_t C, const WindowGeom& g,
@@ -726,7 +819,8 @@ inline TiledLayout tiled_layout(int64_t T, int64_t H, int64_t C, const WindowGeo
   if (forced == 0 && l.strip == 1) l.warps = 4;
   l.strips_per_row = (g.n_theta + l.strip - 1) / l.strip;
   l.n_strips = g.n_cells / g.n_theta * l.strips_per_row;
-  l.heads = tiled_heads_per_block(T, H, C, g.n_cells, l.strip, l.warps);
+  l.pipe = tiled_pipelined(kernel, l.strip);
+  l.heads = tiled_heads_per_block(T, H, C, g.n_cells, l.strip, l.warps, l.pipe);
   return l;
 }
 

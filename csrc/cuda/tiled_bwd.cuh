@@ -54,7 +54,9 @@ using namespace tile;
 
 // KV = false: the dQ pass (x1 = q, x2 = dO for rows; y1 = k, y2 = v staged; row stats).
 // KV = true:  the dK/dV pass (x1 = k, x2 = v for rows; y1 = q, y2 = dO staged; column stats).
-template <typename scalar_t, int C, bool KV, int G, int W>
+// PIPE: the staging pipelined as in the forward (tiled_pipelined; token space only): two
+// buffers of staged rows, three of chunk tokens (with the KV pass's lse and D).
+template <typename scalar_t, int C, bool KV, int G, int W, bool PIPE>
 __global__ void __launch_bounds__(W * kWarpSize)
     attention_bwd_tiled_kernel(const scalar_t* __restrict__ x1, const scalar_t* __restrict__ x2,
                                const scalar_t* __restrict__ y1, const scalar_t* __restrict__ y2,
@@ -74,15 +76,17 @@ __global__ void __launch_bounds__(W * kWarpSize)
   constexpr int kHeadTile = kKeyChunk * kLd<C>;  // elements of one head's staged chunk
   const float scale_log2 = scale * kLog2e;
 
-  // sY1[G][kKeyChunk][kLd<C>], then sY2 likewise (dynamic: more than 48 KB for G = 4).
+  constexpr int NR = PIPE ? 2 : 1;  // buffers of staged rows
+  constexpr int NB = PIPE ? 3 : 1;  // buffers of chunk tokens
+  // sY1[NR][G][kKeyChunk][kLd<C>], then sY2 likewise (dynamic: more than 48 KB for G = 4).
   extern __shared__ __align__(16) unsigned char tiled_smem[];
   scalar_t* const sY1 = reinterpret_cast<scalar_t*>(tiled_smem);
-  scalar_t* const sY2 = sY1 + G * kHeadTile;
-  __shared__ int64_t sTok[kKeyChunk];
-  __shared__ int64_t sImg[kKeyChunk];
-  __shared__ int sCol[kKeyChunk];
-  __shared__ float sLse[G][kKeyChunk];  // KV: lse of the chunk's queries, in the exp2 domain
-  __shared__ float sD[G][kKeyChunk];    // KV: D of the chunk's queries
+  scalar_t* const sY2 = sY1 + NR * G * kHeadTile;
+  __shared__ int64_t sTok[NB][kKeyChunk];
+  __shared__ int64_t sImg[NB][kKeyChunk];
+  __shared__ int sCol[NB][kKeyChunk];
+  __shared__ float sLse[NB][G][kKeyChunk];  // KV: lse of the chunk's queries (exp2 domain)
+  __shared__ float sD[NB][G][kKeyChunk];    // KV: D of the chunk's queries
   __shared__ int64_t sBegin[kMaxRanges];
   __shared__ int64_t sStart[kMaxRanges + 1];
   __shared__ int sRanges;
@@ -120,8 +124,6 @@ __global__ void __launch_bounds__(W * kWarpSize)
     const bool active = u.active;  // warp-uniform
     const int hh = u.hh;
     const int64_t h = h0 + hh;
-    const scalar_t* const sY1h = sY1 + hh * kHeadTile;
-    const scalar_t* const sY2h = sY2 + hh * kHeadTile;
     RowTokens rt = row_tokens(u.w0, qe, active, gid, order, image_id, cell, st.c0);
     float rlse[2] = {0.0f, 0.0f}, rd[2] = {0.0f, 0.0f};
     if (!KV) {
@@ -143,40 +145,14 @@ __global__ void __launch_bounds__(W * kWarpSize)
       for (int e = 0; e < 4; ++e) acc1[nt][e] = acc2[nt][e] = 0.0f;
     }
 
-    for (int64_t k0 = 0; k0 < n_cols; k0 += kKeyChunk) {
-      __syncthreads();
-      const bool sorted = sd.img != nullptr;  // block-uniform
-      if (tid < kKeyChunk) {
-        // s: the chunk token's index (token space) or sorted position (sorted space), and
-        // lse / D indexed by it
-        const int64_t s =
-            sorted ? stage_chunk_token_sorted(tid, k0, n_cols, sd, sBegin, sStart, w.a,
-                                              g.n_theta, sTok, sImg, sCol)
-                   : stage_chunk_token(tid, k0, n_cols, order, image_id, cell, sBegin, sStart,
-                                       w.a, g.n_theta, sTok, sImg, sCol);
-        if (KV) {
-          const float* const lse_c = sorted ? sd.lse : lse;
-          const float* const delta_c = sorted ? sd.delta : delta;
-          for (int j = 0; j < n_heads; ++j) {
-            // a finite lse wherever a pair is unmasked (symmetry); 0 keeps masked lanes finite
-            const float l = s >= 0 ? lse_c[s * H + h0 + j] : 0.0f;
-            sLse[j][tid] = l == -std::numeric_limits<float>::infinity() ? 0.0f : l * kLog2e;
-            sD[j][tid] = s >= 0 ? delta_c[s * H + h0 + j] : 0.0f;
-          }
-        }
-      }
-      if (sorted) {  // y1, y2 gathered: the rows need no staged token
-        stage_chunk_rows_sorted<scalar_t, C, G, W * kWarpSize>(k0, n_cols, sBegin, sStart, y1,
-                                                               y2, H, h0, n_heads, sY1, sY2);
-      } else {
-        __syncthreads();
-        stage_chunk_rows<scalar_t, C, G, W * kWarpSize>(sTok, y1, y2, H, h0, n_heads, sY1,
-                                                        sY2);
-      }
-      __syncthreads();
-      if (!active) continue;
-      const uint32_t okbits = chunk_mask(rt, sCol, sImg, len1, exclude_same_image, tig);
-      if (!__any_sync(0xffffffffu, okbits != 0u)) continue;  // no pair in these 16 rows
+    // Chunk c's products for this warp's unit, from the staged rows sY1h, sY2h of its head,
+    // the chunk tokens' columns and cameras and (KV) their lse and D.
+    const auto consume = [&](const scalar_t* sY1h, const scalar_t* sY2h, const int* col_b,
+                             const int64_t* img_b, const float (*lse_b)[kKeyChunk],
+                             const float (*d_b)[kKeyChunk]) {
+      if (!active) return;
+      const uint32_t okbits = chunk_mask(rt, col_b, img_b, len1, exclude_same_image, tig);
+      if (!__any_sync(0xffffffffu, okbits != 0u)) return;  // no pair in these 16 rows
 
       float sc[NS][4], dp[NS][4];
       mma_rows_t<scalar_t, C>(a1, sY1h, gid, tig, sc);
@@ -189,8 +165,8 @@ __global__ void __launch_bounds__(W * kWarpSize)
           const int r = e >> 1;
           const int key = nt * 8 + 2 * tig + (e & 1);
           const bool ok = (okbits >> (nt * 4 + e)) & 1u;
-          const float l2 = KV ? sLse[hh][key] : rlse[r];
-          const float d = KV ? sD[hh][key] : rd[r];
+          const float l2 = KV ? lse_b[hh][key] : rlse[r];
+          const float d = KV ? d_b[hh][key] : rd[r];
           const float p = ok ? exp2f(sc[nt][e] * scale_log2 - l2) : 0.0f;
           sc[nt][e] = p;
           dp[nt][e] = p * (dp[nt][e] - d);
@@ -199,6 +175,70 @@ __global__ void __launch_bounds__(W * kWarpSize)
       // acc1 += dS Y1 (dQ += dS K, or dK += dS' Q); KV: acc2 += P Y2 (dV += P' dO).
       mma_p_rows<scalar_t, C>(dp, sY1h, gid, tig, acc1);
       if (KV) mma_p_rows<scalar_t, C>(sc, sY2h, gid, tig, acc2);
+    };
+    // Thread tid < kKeyChunk: chunk k0's token tid into token buffer nb (its index in token
+    // space, its sorted position in sorted space), with (KV) lse and D indexed by it.
+    const auto stage_tokens = [&](int64_t k0, int nb) {
+      const bool sorted = sd.img != nullptr;  // block-uniform
+      // s: the chunk token's index (token space) or sorted position (sorted space), and
+      // lse / D indexed by it
+      const int64_t s =
+          sorted ? stage_chunk_token_sorted(tid, k0, n_cols, sd, sBegin, sStart, w.a,
+                                            g.n_theta, sTok[nb], sImg[nb], sCol[nb])
+                 : stage_chunk_token(tid, k0, n_cols, order, image_id, cell, sBegin, sStart,
+                                     w.a, g.n_theta, sTok[nb], sImg[nb], sCol[nb]);
+      if (KV) {
+        const float* const lse_c = sorted ? sd.lse : lse;
+        const float* const delta_c = sorted ? sd.delta : delta;
+        for (int j = 0; j < n_heads; ++j) {
+          // a finite lse wherever a pair is unmasked (symmetry); 0 keeps masked lanes finite
+          const float l = s >= 0 ? lse_c[s * H + h0 + j] : 0.0f;
+          sLse[nb][j][tid] = l == -std::numeric_limits<float>::infinity() ? 0.0f : l * kLog2e;
+          sD[nb][j][tid] = s >= 0 ? delta_c[s * H + h0 + j] : 0.0f;
+        }
+      }
+    };
+    const auto rows1 = [&](int buf) { return sY1 + (buf * G + hh) * kHeadTile; };
+    const auto rows2 = [&](int buf) { return sY2 + (buf * G + hh) * kHeadTile; };
+
+    if constexpr (PIPE) {  // as the forward (tile.cuh for_each_chunk_pipelined)
+      const int64_t n_chunks = (n_cols + kKeyChunk - 1) / kKeyChunk;
+      for_each_chunk_pipelined(
+          n_chunks,
+          [&](int64_t c) {
+            if (tid < kKeyChunk && c < n_chunks) {
+              stage_tokens(c * kKeyChunk, static_cast<int>(c % 3));
+            }
+          },
+          [&](int64_t c) {
+            const int buf = static_cast<int>(c & 1);
+            stage_chunk_rows<scalar_t, C, G, W * kWarpSize, true>(
+                sTok[c % 3], y1, y2, H, h0, n_heads, sY1 + buf * G * kHeadTile,
+                sY2 + buf * G * kHeadTile);
+            cp_async_commit();
+          },
+          [&](int64_t c) {
+            const int nb = static_cast<int>(c % 3);
+            const int buf = static_cast<int>(c & 1);
+            consume(rows1(buf), rows2(buf), sCol[nb], sImg[nb], sLse[nb], sD[nb]);
+          });
+    } else {
+      for (int64_t k0 = 0; k0 < n_cols; k0 += kKeyChunk) {
+        __syncthreads();
+        const bool sorted = sd.img != nullptr;  // block-uniform
+        if (tid < kKeyChunk) stage_tokens(k0, 0);
+        if (sorted) {  // y1, y2 gathered: the rows need no staged token
+          stage_chunk_rows_sorted<scalar_t, C, G, W * kWarpSize>(k0, n_cols, sBegin, sStart,
+                                                                 y1, y2, H, h0, n_heads, sY1,
+                                                                 sY2);
+        } else {
+          __syncthreads();
+          stage_chunk_rows<scalar_t, C, G, W * kWarpSize>(sTok[0], y1, y2, H, h0, n_heads,
+                                                          sY1, sY2);
+        }
+        __syncthreads();
+        consume(rows1(0), rows2(0), sCol[0], sImg[0], sLse[0], sD[0]);
+      }
     }
     if (!active) continue;
     reload_row_tokens(rt, u.w0, gid, order);
@@ -208,13 +248,13 @@ __global__ void __launch_bounds__(W * kWarpSize)
   }
 }
 
-template <typename scalar_t, int C, bool KV, int G, int W>
+template <typename scalar_t, int C, bool KV, int G, int W, bool PIPE>
 void launch_pass(const BwdPassArgs& a) {
   const int64_t T = a.x1.size(0), H = a.x1.size(1);
   const dim3 grid(static_cast<unsigned>(a.layout.n_strips + 1),
                   static_cast<unsigned>((H + G - 1) / G));
-  const auto kernel = attention_bwd_tiled_kernel<scalar_t, C, KV, G, W>;
-  const size_t smem = tiled_smem_bytes<C>(G);
+  const auto kernel = attention_bwd_tiled_kernel<scalar_t, C, KV, G, W, PIPE>;
+  const size_t smem = tiled_smem_bytes<C>(G) * (PIPE ? 2 : 1);
   static std::atomic<uint64_t> smem_opted{0};
   allow_dynamic_smem(kernel, smem, a.x1.get_device(), smem_opted);
   kernel<<<grid, W * kWarpSize, smem, at::cuda::getCurrentCUDAStream()>>>(
@@ -235,10 +275,15 @@ void launch_bwd_tiled_pass_for(const BwdPassArgs& a) {
     using scalar_t = typename decltype(tag)::type;
     constexpr int C = decltype(cc)::value;
     constexpr int G = decltype(heads)::value;
+    // C <= 64 here (kBwdMaxDim): the pipelined passes fit for every G
+    if (a.layout.pipe) {
+      if (a.kv) return launch_pass<scalar_t, C, true, G, W, true>(a);
+      return launch_pass<scalar_t, C, false, G, W, true>(a);
+    }
     if (a.kv) {
-      launch_pass<scalar_t, C, true, G, W>(a);
+      launch_pass<scalar_t, C, true, G, W, false>(a);
     } else {
-      launch_pass<scalar_t, C, false, G, W>(a);
+      launch_pass<scalar_t, C, false, G, W, false>(a);
     }
   });
 }

@@ -48,8 +48,9 @@ namespace {
 
 using namespace tile;
 
-// Fragment layouts and the building blocks: see cuda/tile.cuh.
-template <typename scalar_t, int C, int G, int W>
+// Fragment layouts and the building blocks: see cuda/tile.cuh. PIPE: the staging pipelined
+// (tiled_pipelined; token space only): two buffers of staged rows, three of chunk tokens.
+template <typename scalar_t, int C, int G, int W, bool PIPE>
 __global__ void __launch_bounds__(W * kWarpSize, tile_min_blocks(C, W))
     attention_fwd_tiled_kernel(const scalar_t* __restrict__ q, const scalar_t* __restrict__ k,
                                const scalar_t* __restrict__ v,
@@ -67,13 +68,15 @@ __global__ void __launch_bounds__(W * kWarpSize, tile_min_blocks(C, W))
   constexpr int kHeadTile = kKeyChunk * kLd<C>;  // elements of one head's staged chunk
   constexpr float kNegInf = -std::numeric_limits<float>::infinity();
 
-  // sK[G][kKeyChunk][kLd<C>], then sV likewise (dynamic: G = 4 passes 48 KB at C = 48).
+  constexpr int NR = PIPE ? 2 : 1;  // buffers of staged rows
+  constexpr int NB = PIPE ? 3 : 1;  // buffers of chunk tokens
+  // sK[NR][G][kKeyChunk][kLd<C>], then sV likewise (dynamic: G = 4 passes 48 KB at C = 48).
   extern __shared__ __align__(16) unsigned char tiled_smem[];
   scalar_t* const sK = reinterpret_cast<scalar_t*>(tiled_smem);
-  scalar_t* const sV = sK + G * kHeadTile;
-  __shared__ int64_t sTok[kKeyChunk];
-  __shared__ int64_t sImg[kKeyChunk];
-  __shared__ int sCol[kKeyChunk];
+  scalar_t* const sV = sK + NR * G * kHeadTile;
+  __shared__ int64_t sTok[NB][kKeyChunk];
+  __shared__ int64_t sImg[NB][kKeyChunk];
+  __shared__ int sCol[NB][kKeyChunk];
   __shared__ int64_t sBegin[kMaxRanges];
   __shared__ int64_t sStart[kMaxRanges + 1];
   __shared__ int sRanges;
@@ -112,8 +115,6 @@ __global__ void __launch_bounds__(W * kWarpSize, tile_min_blocks(C, W))
     const TileUnit u = tile_unit(u0, warp, n_units, n_heads, qb);
     const bool active = u.active;  // warp-uniform
     const int64_t h = h0 + u.hh;
-    const scalar_t* const sKh = sK + u.hh * kHeadTile;
-    const scalar_t* const sVh = sV + u.hh * kHeadTile;
     RowTokens rt = row_tokens(u.w0, qe, active, gid, order, image_id, cell, st.c0);
     uint32_t qa[C / 16][4];
     load_a<scalar_t, C>(q, rt, H, h, tig, qa);
@@ -126,28 +127,14 @@ __global__ void __launch_bounds__(W * kWarpSize, tile_min_blocks(C, W))
     float m[2] = {kNegInf, kNegInf};
     float l[2] = {0.0f, 0.0f};
 
-    for (int64_t k0 = 0; k0 < n_keys; k0 += kKeyChunk) {
-      __syncthreads();  // the previous chunk is consumed
-      if (sd.img != nullptr) {  // sorted space (k, v gathered): tokens and rows at once
-        if (tid < kKeyChunk) {
-          stage_chunk_token_sorted(tid, k0, n_keys, sd, sBegin, sStart, w.a, g.n_theta, sTok,
-                                   sImg, sCol);
-        }
-        stage_chunk_rows_sorted<scalar_t, C, G, W * kWarpSize>(k0, n_keys, sBegin, sStart, k,
-                                                               v, H, h0, n_heads, sK, sV);
-      } else {
-        if (tid < kKeyChunk) {
-          stage_chunk_token(tid, k0, n_keys, order, image_id, cell, sBegin, sStart, w.a,
-                            g.n_theta, sTok, sImg, sCol);
-        }
-        __syncthreads();
-        stage_chunk_rows<scalar_t, C, G, W * kWarpSize>(sTok, k, v, H, h0, n_heads, sK, sV);
-      }
-      __syncthreads();
-      if (!active) continue;
+    // Chunk c's products for this warp's unit, from the staged rows sKh, sVh of its head and
+    // the chunk tokens' columns and cameras.
+    const auto consume = [&](const scalar_t* sKh, const scalar_t* sVh, const int* col_b,
+                             const int64_t* img_b) {
+      if (!active) return;
       // Which of the warp's pairs are candidates (cell window by column, other camera).
-      const uint32_t okbits = chunk_mask(rt, sCol, sImg, len1, exclude_same_image, tig);
-      if (!__any_sync(0xffffffffu, okbits != 0u)) continue;  // nothing for these 16 rows
+      const uint32_t okbits = chunk_mask(rt, col_b, img_b, len1, exclude_same_image, tig);
+      if (!__any_sync(0xffffffffu, okbits != 0u)) return;  // nothing for these 16 rows
 
       // Scores of the warp's 16 queries against the chunk's 64 keys.
       float sc[NS][4];
@@ -190,6 +177,55 @@ __global__ void __launch_bounds__(W * kWarpSize, tile_min_blocks(C, W))
         }
       }
       mma_p_rows<scalar_t, C>(sc, sVh, gid, tig, o);  // O += P V
+    };
+    const auto rows_k = [&](int buf) { return sK + (buf * G + u.hh) * kHeadTile; };
+    const auto rows_v = [&](int buf) { return sV + (buf * G + u.hh) * kHeadTile; };
+
+    if constexpr (PIPE) {
+      const int64_t n_chunks = (n_keys + kKeyChunk - 1) / kKeyChunk;
+      for_each_chunk_pipelined(
+          n_chunks,
+          [&](int64_t c) {
+            if (tid < kKeyChunk && c < n_chunks) {
+              const int nb = static_cast<int>(c % 3);
+              stage_chunk_token(tid, c * kKeyChunk, n_keys, order, image_id, cell, sBegin,
+                                sStart, w.a, g.n_theta, sTok[nb], sImg[nb], sCol[nb]);
+            }
+          },
+          [&](int64_t c) {
+            const int buf = static_cast<int>(c & 1);
+            stage_chunk_rows<scalar_t, C, G, W * kWarpSize, true>(
+                sTok[c % 3], k, v, H, h0, n_heads, sK + buf * G * kHeadTile,
+                sV + buf * G * kHeadTile);
+            cp_async_commit();
+          },
+          [&](int64_t c) {
+            const int nb = static_cast<int>(c % 3);
+            const int buf = static_cast<int>(c & 1);
+            consume(rows_k(buf), rows_v(buf), sCol[nb], sImg[nb]);
+          });
+    } else {
+      for (int64_t k0 = 0; k0 < n_keys; k0 += kKeyChunk) {
+        __syncthreads();  // the previous chunk is consumed
+        if (sd.img != nullptr) {  // sorted space (k, v gathered): tokens and rows at once
+          if (tid < kKeyChunk) {
+            stage_chunk_token_sorted(tid, k0, n_keys, sd, sBegin, sStart, w.a, g.n_theta,
+                                     sTok[0], sImg[0], sCol[0]);
+          }
+          stage_chunk_rows_sorted<scalar_t, C, G, W * kWarpSize>(k0, n_keys, sBegin, sStart,
+                                                                 k, v, H, h0, n_heads, sK, sV);
+        } else {
+          if (tid < kKeyChunk) {
+            stage_chunk_token(tid, k0, n_keys, order, image_id, cell, sBegin, sStart, w.a,
+                              g.n_theta, sTok[0], sImg[0], sCol[0]);
+          }
+          __syncthreads();
+          stage_chunk_rows<scalar_t, C, G, W * kWarpSize>(sTok[0], k, v, H, h0, n_heads, sK,
+                                                          sV);
+        }
+        __syncthreads();
+        consume(rows_k(0), rows_v(0), sCol[0], sImg[0]);
+      }
     }
     if (!active) continue;
     float inv[2];
@@ -211,13 +247,13 @@ __global__ void __launch_bounds__(W * kWarpSize, tile_min_blocks(C, W))
   }
 }
 
-template <typename scalar_t, int C, int G, int W>
+template <typename scalar_t, int C, int G, int W, bool PIPE>
 void launch_fwd_tiled(const FwdTiledArgs& a) {
   const int64_t T = a.q.size(0), H = a.q.size(1);
   const dim3 grid(static_cast<unsigned>(a.layout.n_strips + 1),
                   static_cast<unsigned>((H + G - 1) / G));
-  const auto kernel = attention_fwd_tiled_kernel<scalar_t, C, G, W>;
-  const size_t smem = tiled_smem_bytes<C>(G);
+  const auto kernel = attention_fwd_tiled_kernel<scalar_t, C, G, W, PIPE>;
+  const size_t smem = tiled_smem_bytes<C>(G) * (PIPE ? 2 : 1);
   static std::atomic<uint64_t> smem_opted{0};
   allow_dynamic_smem(kernel, smem, a.q.get_device(), smem_opted);
   kernel<<<grid, W * kWarpSize, smem, at::cuda::getCurrentCUDAStream()>>>(
@@ -235,8 +271,15 @@ template <int W>
 void launch_fwd_tiled_for(const FwdTiledArgs& a) {
   dispatch_tiled<kFwdMaxDim>(a.q.scalar_type(), a.q.size(2), a.layout,
                              [&](auto tag, auto cc, auto heads) {
-    launch_fwd_tiled<typename decltype(tag)::type, decltype(cc)::value, decltype(heads)::value,
-                     W>(a);
+    using scalar_t = typename decltype(tag)::type;
+    constexpr int C = decltype(cc)::value;
+    constexpr int G = decltype(heads)::value;
+    // the pipelined kernel wherever its two buffers fit (tiled_heads_per_block keeps G <= 2
+    // for C > 64)
+    if constexpr (C <= 64 || G <= 2) {
+      if (a.layout.pipe) return launch_fwd_tiled<scalar_t, C, G, W, true>(a);
+    }
+    launch_fwd_tiled<scalar_t, C, G, W, false>(a);
   });
 }
 
