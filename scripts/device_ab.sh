@@ -92,7 +92,8 @@ keys = ("grid_ms", "fwd_ms", "bwd_ms", "pipeline_ms", "pipeline_graph_ms", "sdpa
         "fwd_warp_ms", "fwd_warp_narrow_ms", "fwd_tiled_ms", "bwd_warp_ms",
         "bwd_warp_narrow_ms", "bwd_tiled_ms", "fwd_tiled_h1_ms", "bwd_tiled_h1_ms",
         "fwd_tiled_w4_ms", "fwd_tiled_w8_ms", "bwd_tiled_w8_ms", "fwd_tiled_pipe_ms",
-        "fwd_tiled_pipe_h4_ms", "fwd_tiled_pipe_w4_ms")
+        "fwd_tiled_pipe_h4_ms", "fwd_tiled_pipe_w4_ms", "bwd_tiled_pipe_ms",
+        "fwd_tiled_plain_ms", "bwd_tiled_plain_ms")
 print(f"{'config':8} {'metric':18} " + " ".join(f"{r:>9}" for r in runs))
 for config in ("paper", "2x", "4x", "1M"):
     for key in keys:

@@ -111,7 +111,7 @@ case $size in
         ;;
     all-tests)
         limit=570
-        export T_BUILD=100 T_TEST=455
+        export T_BUILD=125 T_TEST=435
         direct="build test"  # no TESTS: device_run.sh's default test paths
         ;;
     *)
