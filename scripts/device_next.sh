@@ -3,7 +3,7 @@
 #   bash scripts/device_next.sh full     # ~10 min: every CUDA test (pending first), timing
 #   bash scripts/device_next.sh medium   # ~7 min: every CUDA test (pending first), 4x/1M timing
 #   bash scripts/device_next.sh short    # ~4.5 min: the CUDA tests, pending first, for 140 s
-#   bash scripts/device_next.sh tiny     # ~3 min: the CUDA tests, pending first, for 90 s
+#   bash scripts/device_next.sh tiny     # ~3 min: the CUDA tests, pending first, for 60 s
 #   bash scripts/device_next.sh report   # ~10 min: the benchmark report on paper and 4x
 #   bash scripts/device_next.sh goals    # ~4 min: the report's goal rows only (ours, dense SDPA
 #                                        #   as PyTorch picks it, exact Flex) on paper and 4x
@@ -88,7 +88,7 @@ case $size in
         ;;
     tiny)
         limit=190
-        export T_BUILD=100 T_TEST=80 T_SANITIZE=40
+        export T_BUILD=125 T_TEST=60 T_SANITIZE=40
         ;;
     report)
         limit=560
