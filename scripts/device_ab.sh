@@ -88,12 +88,12 @@ from pathlib import Path
 log = Path(sys.argv[1])
 runs = {r: json.loads((log / r / "timing_cuda.json").read_text())
         for r in ("A1", "B1", "A2", "B2") if (log / r / "timing_cuda.json").exists()}
-keys = ("grid_ms", "fwd_ms", "bwd_ms", "pipeline_ms", "pipeline_graph_ms", "sdpa_fwdbwd_ms",
-        "fwd_warp_ms", "fwd_warp_narrow_ms", "fwd_tiled_ms", "bwd_warp_ms",
-        "bwd_warp_narrow_ms", "bwd_tiled_ms", "fwd_tiled_h1_ms", "bwd_tiled_h1_ms",
-        "fwd_tiled_w4_ms", "fwd_tiled_w8_ms", "bwd_tiled_w8_ms", "fwd_tiled_pipe_ms",
-        "fwd_tiled_pipe_h4_ms", "fwd_tiled_pipe_w4_ms", "bwd_tiled_pipe_ms",
-        "fwd_tiled_plain_ms", "bwd_tiled_plain_ms")
+# the pipeline's times first, then every other time the runs hold (each variant's kernels)
+keys = ["grid_ms", "fwd_ms", "bwd_ms", "pipeline_ms", "pipeline_graph_ms", "sdpa_fwdbwd_ms"]
+for d in runs.values():
+    for cfg in d.values():
+        if isinstance(cfg, dict):
+            keys += [k for k in cfg if k.endswith("_ms") and k not in keys]
 print(f"{'config':8} {'metric':18} " + " ".join(f"{r:>9}" for r in runs))
 for config in ("paper", "2x", "4x", "1M"):
     for key in keys:

@@ -53,28 +53,22 @@ def run_ops() -> None:
         q, k_, v = (torch.randn(n, 2, 48, generator=g).to(dev, torch.bfloat16) for _ in range(3))
         geo = (cell, image_id, order, offsets, n_theta, n_h, window, True, 0.2)
         ops = torch.ops.crossdepth_ops
-        # strips of 1, 3 and 4 cells, in token and in sorted space, with 4 and 8 warps per block
-        # (plain staging: CROSSDEPTH_OPS_CUDA_TILED_PIPE=0; the pipelined kernels below)
-        os.environ["CROSSDEPTH_OPS_CUDA_TILED_PIPE"] = "0"
-        for strip, sorted_space, warps in (("1", "0", "4"), ("3", "1", "4"), ("4", "0", "4"),
-                                           ("4", "1", "4"), ("1", "0", "8"), ("4", "1", "8")):
-            os.environ["CROSSDEPTH_OPS_CUDA_TILED_STRIP"] = strip
-            os.environ["CROSSDEPTH_OPS_CUDA_TILED_SORTED"] = sorted_space
-            os.environ["CROSSDEPTH_OPS_CUDA_TILED_WARPS"] = warps
+        # (strip width, sorted space, warps per block, pipelined staging, heads per block):
+        # strips of 1, 3 and 4 cells, in token and in sorted space, with 4 and 8 warps per
+        # block, plain; then pipelined (cp.async staging) with 2 and 4 heads per block
+        layouts = (("1", "0", "4", "0", "auto"), ("3", "1", "4", "0", "auto"),
+                   ("4", "0", "4", "0", "auto"), ("4", "1", "4", "0", "auto"),
+                   ("1", "0", "8", "0", "auto"), ("4", "1", "8", "0", "auto"),
+                   ("1", "0", "4", "1", "auto"), ("4", "0", "8", "1", "auto"),
+                   ("4", "0", "8", "1", "4"))
+        names = ("STRIP", "SORTED", "WARPS", "PIPE", "HEADS")
+        for layout in layouts:
+            for name, val in zip(names, layout, strict=True):
+                os.environ[f"CROSSDEPTH_OPS_CUDA_TILED_{name}"] = val
             out, lse = ops.cuda_windowed_attention_fwd_tiled(q, k_, v, *geo)
             ops.cuda_windowed_attention_bwd_tiled(torch.randn_like(out), q, k_, v, out, lse,
                                                   *geo)
-        # the pipelined kernels (cp.async staging): layouts of 2 and 4 heads per block
-        os.environ["CROSSDEPTH_OPS_CUDA_TILED_SORTED"] = "0"
-        os.environ["CROSSDEPTH_OPS_CUDA_TILED_PIPE"] = "1"
-        for strip, warps, heads in (("1", "4", "auto"), ("4", "8", "auto"), ("4", "8", "4")):
-            os.environ["CROSSDEPTH_OPS_CUDA_TILED_STRIP"] = strip
-            os.environ["CROSSDEPTH_OPS_CUDA_TILED_WARPS"] = warps
-            os.environ["CROSSDEPTH_OPS_CUDA_TILED_HEADS"] = heads
-            out, lse = ops.cuda_windowed_attention_fwd_tiled(q, k_, v, *geo)
-            ops.cuda_windowed_attention_bwd_tiled(torch.randn_like(out), q, k_, v, out, lse,
-                                                  *geo)
-        for name in ("STRIP", "SORTED", "WARPS", "PIPE", "HEADS"):
+        for name in names:
             os.environ.pop(f"CROSSDEPTH_OPS_CUDA_TILED_{name}")
     torch.cuda.synchronize()
     print("crossdepth_ops sanitize workload: done")

@@ -1022,6 +1022,16 @@ def _layout_op():
     return op
 
 
+def _set_tiled_env(monkeypatch, **values: str | None) -> None:
+    """CROSSDEPTH_OPS_CUDA_TILED_<NAME> set to each value, or unset where it is None."""
+    for name, val in values.items():
+        var = f"CROSSDEPTH_OPS_CUDA_TILED_{name.upper()}"
+        if val is None:
+            monkeypatch.delenv(var, raising=False)
+        else:
+            monkeypatch.setenv(var, val)
+
+
 @pytest.mark.parametrize(
     ("tokens", "n_theta", "n_h", "window", "env", "warps", "backward", "expected"),
     [
@@ -1067,13 +1077,7 @@ def test_tiled_layout_follows_mean_occupancy(monkeypatch, tokens, n_theta, n_h, 
     C = 48) and the warps per block W (unless forced: the forward's 8, or 4 where S = 1, and
     the backward's 4), with the plain staging (CROSSDEPTH_OPS_CUDA_TILED_PIPE=0)."""
     op = _layout_op()
-    monkeypatch.delenv("CROSSDEPTH_OPS_CUDA_TILED_HEADS", raising=False)
-    monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_PIPE", "0")
-    for name, val in (("TILED_STRIP", env), ("TILED_WARPS", warps)):
-        if val is None:
-            monkeypatch.delenv(f"CROSSDEPTH_OPS_CUDA_{name}", raising=False)
-        else:
-            monkeypatch.setenv(f"CROSSDEPTH_OPS_CUDA_{name}", val)
+    _set_tiled_env(monkeypatch, heads=None, pipe="0", strip=env, warps=warps)
     assert tuple(op(tokens, 8, 48, n_theta, n_h, window, 1, backward)) == expected
     if not backward:  # the default argument is the forward's layout
         assert tuple(op(tokens, 8, 48, n_theta, n_h, window, 1)) == expected
@@ -1197,11 +1201,6 @@ def test_tiled_pipelined_layout_caps_heads(monkeypatch, pipe, dim, sorted_space,
     one buffer of 4 heads did; sorted space and CROSSDEPTH_OPS_CUDA_TILED_PIPE=0 keep the
     plain layout."""
     op = _layout_op()
-    for name, val in (("TILED_STRIP", strip), ("TILED_HEADS", heads), ("TILED_PIPE", pipe)):
-        if val is None:
-            monkeypatch.delenv(f"CROSSDEPTH_OPS_CUDA_{name}", raising=False)
-        else:
-            monkeypatch.setenv(f"CROSSDEPTH_OPS_CUDA_{name}", val)
-    monkeypatch.delenv("CROSSDEPTH_OPS_CUDA_TILED_WARPS", raising=False)
-    monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_SORTED", sorted_space)
+    _set_tiled_env(monkeypatch, strip=strip, heads=heads, pipe=pipe, warps=None,
+                   sorted=sorted_space)
     assert tuple(op(92_160, 8, dim, 360, 128, 5, 1, backward)) == expected
