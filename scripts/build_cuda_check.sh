@@ -20,6 +20,20 @@ export PATH="$CUDA_HOME/bin:$PATH"
 export TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-8.0;9.0}
 export MAX_JOBS=${MAX_JOBS:-2}
 
+# Free-space preflight: a new venv holds the CUDA torch (about 5.5 GB) and nvcc's
+# intermediate files need about 1 GB more. A full disk otherwise shows up as an nvcc
+# "No space left on device" deep inside the ninja log.
+need_gb=2
+[ -x "$venv/bin/python" ] || need_gb=8
+for dir in "$(dirname "$venv")" "${TMPDIR:-/tmp}"; do
+  free_gb=$(( $(df -Pk "$dir" | awk 'NR == 2 {print $4}') / 1048576 ))
+  if [ "$free_gb" -lt "$need_gb" ]; then
+    echo "build_cuda_check: $dir has ${free_gb} GB free; the build needs ${need_gb} GB" \
+      "(a CUDA torch venv and nvcc's temporary files). Free some space and rerun." >&2
+    exit 1
+  fi
+done
+
 if [ ! -x "$venv/bin/python" ]; then
   python3 -m venv "$venv"
 fi
