@@ -9,18 +9,18 @@
 set -uo pipefail
 
 repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
-commit=${1:-HEAD}
+sha=$(git -C "$repo" rev-parse "${1:-HEAD}")  # resolved once: HEAD may move meanwhile
 log=${CI_LOG:-/tmp/ci_dry_run.log}
 clone=$(mktemp -d /tmp/ci_dry_run.XXXXXX)
 trap 'rm -rf "$clone"' EXIT
 
 git clone -q "$repo" "$clone"
-git -C "$clone" checkout -q "$(git -C "$repo" rev-parse "$commit")"
+git -C "$clone" checkout -q "$sha"
 start=$(date +%s)
 (cd "$clone" && bash .ci/run) >"$log" 2>&1
 rc=$?
 grep -a "build_cuda_check:" "$log" || true
 grep -aE "^[0-9]+ (passed|failed)|(passed|failed).* in [0-9.]+s" "$log" | tail -1 || true
-echo "ci_dry_run: $(git -C "$repo" rev-parse --short "$commit") exit $rc after" \
+echo "ci_dry_run: ${sha:0:7} exit $rc after" \
   "$(( $(date +%s) - start )) s (log $log)"
 exit $rc
