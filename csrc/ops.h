@@ -45,8 +45,9 @@ std::tuple<at::Tensor, at::Tensor> windowed_attention_fwd_tiled_cuda(
 
 // The launch layout the tiled kernels take for T tokens of H heads of dim C on this grid
 // (csrc/cuda/tile.cuh tiled_layout, environment overrides included): {cells per strip S,
-// heads per block G, number of strips, warps per block W} of the tiled forward, or with
-// `backward` of the tiled backward's passes. For tests and benchmarks; no tensors, no device.
+// heads per block G, number of strips, warps per block W, 1 where the staging is pipelined
+// (cp.async, tiled_pipelined) else 0} of the tiled forward, or with `backward` of the tiled
+// backward's passes. For tests and benchmarks; no tensors, no device.
 std::vector<int64_t> tiled_layout_cuda(int64_t T, int64_t H, int64_t C, int64_t n_theta,
                                        int64_t n_h, int64_t window, int64_t n_frames,
                                        bool backward);

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # CI build check of the C++/CUDA extension: compile and link crossdepth_ops._C against a
-# CUDA build of torch (no GPU needed). Idempotent: reuses the venv and ninja's object files.
+# CUDA build of torch (no GPU needed), then run its host-only tests (tests/test_cuda_layout.py).
+# Idempotent: reuses the venv and ninja's object files.
 #
 #   scripts/build_cuda_check.sh
 #
@@ -56,4 +57,8 @@ for name in ("cylinder_bin", "bucket_sort", "window_neighbors", "windowed_attent
              "windowed_attention_bwd", "windowed_attention_bwd_tiled"):
     print(getattr(torch.ops.crossdepth_ops, "cuda_" + name).default._schema)
 PY
+# The extension's host-only tests (the tiled kernels' launch layout: no tensors, no device),
+# against this library and this torch.
+PYTHONPATH="$repo" CROSSDEPTH_OPS_CUDA_LIB="$repo/$so" "$venv/bin/python" -m pytest -q \
+  -p no:cacheprovider tests/test_cuda_layout.py
 echo "build_cuda_check: OK ($so, $(( $(date +%s) - start )) s, arch ${TORCH_CUDA_ARCH_LIST})"

@@ -4,7 +4,8 @@
 # card.
 #   bash scripts/device_ab.sh scripts/patches/a.patch [scripts/patches/b.patch]
 # Builds A and B in copies under /tmp (at the same time, half the cores each), runs TESTS
-# (default tests/test_cuda_backend.py tests/test_cuda_random.py) on B, then benchmarks/cuda_timing.py on A, B, A, B
+# (default tests/test_cuda_backend.py tests/test_cuda_random.py tests/test_cuda_layout.py)
+# on B, then benchmarks/cuda_timing.py on A, B, A, B
 # (CUDA_TIMING_CONFIGS, default paper,4x,1M), and prints a table of the medians.
 #   TESTS, T_BUILD, T_TEST, T_TIMING, SAN_TOOLS, T_SANITIZE  as in scripts/device_run.sh
 #   AB_SANITIZE=1     also run compute-sanitizer (SAN_TOOLS) on A and B while B's tests run
@@ -60,7 +61,7 @@ if [ "${AB_SANITIZE:-0}" = 1 ]; then
 fi
 # shellcheck disable=SC2086
 (cd /tmp/ab_B && PYTHONPATH=/tmp/ab_B timeout "${T_TEST:-400}" $PY -m pytest -q --tb=short \
-    -p no:cacheprovider ${TESTS:-tests/test_cuda_backend.py tests/test_cuda_random.py} > "$LOG/tests_B.log" 2>&1)
+    -p no:cacheprovider ${TESTS:-tests/test_cuda_backend.py tests/test_cuda_random.py tests/test_cuda_layout.py} > "$LOG/tests_B.log" 2>&1)
 tests_rc=$?
 summary "tests B rc=$tests_rc $(tail -1 "$LOG/tests_B.log")"
 wait

@@ -38,7 +38,7 @@ set -uo pipefail
 cd "$(dirname "$0")/.."
 size=${1:-short}
 pending=scripts/gpu_tests_pending.txt
-all_tests="tests/test_cuda_random.py tests/test_cuda_backend.py"
+all_tests="tests/test_cuda_random.py tests/test_cuda_backend.py tests/test_cuda_layout.py"
 first=build
 after=
 direct=  # the sizes without test ids: device_run.sh's stages, run as they are

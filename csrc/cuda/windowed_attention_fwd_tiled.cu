@@ -172,7 +172,7 @@ std::vector<int64_t> tiled_layout_cuda(int64_t T, int64_t H, int64_t C, int64_t 
   const cuda::tile::TiledLayout l = cuda::tile::tiled_layout(
       T, H, C, g,
       backward ? cuda::tile::TiledKernel::kBackward : cuda::tile::TiledKernel::kForward);
-  return {l.strip, l.heads, l.n_strips, l.warps};
+  return {l.strip, l.heads, l.n_strips, l.warps, l.pipe ? 1 : 0};
 }
 
 }  // namespace crossdepth_ops
