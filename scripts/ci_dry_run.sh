@@ -20,7 +20,7 @@ start=$(date +%s)
 (cd "$clone" && bash .ci/run) >"$log" 2>&1
 rc=$?
 grep -a "build_cuda_check:" "$log" || true
-grep -aE "^[0-9]+ (passed|failed)|(passed|failed).* in [0-9.]+s" "$log" | tail -1 || true
+grep -aE "(passed|failed|error).* in [0-9.]+s" "$log" | tail -1 || true
 echo "ci_dry_run: ${sha:0:7} exit $rc after" \
   "$(( $(date +%s) - start )) s (log $log)"
 exit $rc

@@ -4,9 +4,8 @@
 # card.
 #   bash scripts/device_ab.sh scripts/patches/a.patch [scripts/patches/b.patch]
 # Builds A and B in copies under /tmp (at the same time, half the cores each), runs TESTS
-# (default tests/test_cuda_backend.py tests/test_cuda_random.py tests/test_cuda_layout.py)
-# on B, then benchmarks/cuda_timing.py on A, B, A, B
-# (CUDA_TIMING_CONFIGS, default paper,4x,1M), and prints a table of the medians.
+# (default: scripts/cuda_tests.sh's CUDA_TESTS) on B, then benchmarks/cuda_timing.py on A, B,
+# A, B (CUDA_TIMING_CONFIGS, default paper,4x,1M), and prints a table of the medians.
 #   TESTS, T_BUILD, T_TEST, T_TIMING, SAN_TOOLS, T_SANITIZE  as in scripts/device_run.sh
 #   AB_SANITIZE=1     also run compute-sanitizer (SAN_TOOLS) on A and B while B's tests run
 #   AB_CONFIGS2       configs of the second A/B pair (default: those of the first; none:
@@ -21,6 +20,7 @@
 # Files: $OUT/device_ab.tar.gz (logs, the four timing JSONs) and $OUT/ab_summary.txt.
 set -uo pipefail
 cd "$(dirname "$0")/.."
+. scripts/cuda_tests.sh
 [ $# -ge 1 ] || { echo "usage: device_ab.sh PATCH [PATCH ...]"; exit 2; }
 patches=()
 for p in "$@"; do patches+=("$(realpath "$p")"); done
@@ -61,7 +61,7 @@ if [ "${AB_SANITIZE:-0}" = 1 ]; then
 fi
 # shellcheck disable=SC2086
 (cd /tmp/ab_B && PYTHONPATH=/tmp/ab_B timeout "${T_TEST:-400}" $PY -m pytest -q --tb=short \
-    -p no:cacheprovider ${TESTS:-tests/test_cuda_backend.py tests/test_cuda_random.py tests/test_cuda_layout.py} > "$LOG/tests_B.log" 2>&1)
+    -p no:cacheprovider ${TESTS:-$CUDA_TESTS} > "$LOG/tests_B.log" 2>&1)
 tests_rc=$?
 summary "tests B rc=$tests_rc $(tail -1 "$LOG/tests_B.log")"
 wait

@@ -36,9 +36,9 @@
 # ids and the pending list are the patched tree's (on the device its copy; locally, yours).
 set -uo pipefail
 cd "$(dirname "$0")/.."
+. scripts/cuda_tests.sh
 size=${1:-short}
 pending=scripts/gpu_tests_pending.txt
-all_tests="tests/test_cuda_random.py tests/test_cuda_backend.py tests/test_cuda_layout.py"
 first=build
 after=
 direct=  # the sizes without test ids: device_run.sh's stages, run as they are
@@ -124,15 +124,15 @@ if [ -n "$direct" ]; then  # report, goals, profile-4x, all-tests
     exec bash scripts/device_call.sh "$limit" bash scripts/device_run.sh $direct
 fi
 
-# Every test id of $all_tests (collected without the extension: the ids do not depend on it):
+# Every test id of $CUDA_TESTS (collected without the extension: the ids do not depend on it):
 # TESTS_FIRST the pending ones, TESTS the others (device_run.sh runs TESTS_FIRST in a pytest
 # of its own first: within one run pytest groups the tests by the rig fixture's parameter, so
 # pending ids given first on the command line would still run in rig order); TESTS the plain
 # paths when collecting fails.
-ids=$(${PY:-python3} -m pytest --co -q -p no:cacheprovider $all_tests 2> /dev/null | grep '::')
+ids=$(${PY:-python3} -m pytest --co -q -p no:cacheprovider $CUDA_TESTS 2> /dev/null | grep '::')
 TESTS_FIRST=
 if [ -z "$ids" ]; then
-    TESTS=$all_tests
+    TESTS=$CUDA_TESTS
 elif [ -f "$pending" ]; then
     want=$(grep -v '^#' "$pending")
     TESTS_FIRST=$(grep -xF -f <(echo "$want") <<< "$ids" | tr '\n' ' ')

@@ -5,8 +5,7 @@
 #   (default: all but profile and public; profile = per-kernel times via torch.profiler, then
 #   ncu on the attention kernels, NCU_KERNELS a regex of kernel names; public = where the
 #   public API's time goes, scripts/profile_public.py on PUBLIC_CONFIG, default paper)
-#   TESTS  the test paths to run on the GPU (default tests/test_cuda_backend.py
-#          tests/test_cuda_random.py tests/test_cuda_layout.py)
+#   TESTS  the test paths to run on the GPU (default: scripts/cuda_tests.sh's CUDA_TESTS)
 #   TESTS_FIRST  test ids run before TESTS, in a pytest run of their own (the pending ones)
 #   BENCH_ARGS  extra arguments of benchmarks.report (e.g. --configs paper,4x)
 #   BENCH2_ARGS  arguments of a second report run after the first (into $OUT/run/report2)
@@ -18,6 +17,7 @@
 # Files: $OUT/device_run.tar.gz (all logs, JSON, plots) and $OUT/summary.txt.
 set -uo pipefail
 cd "$(dirname "$0")/.."
+. scripts/cuda_tests.sh
 OUT=${OUT:-$PWD/benchmarks/out}
 LOG=$OUT/run
 mkdir -p "$LOG"
@@ -61,7 +61,7 @@ if has test; then
         pack
     fi
     left=$(( t_end - $(date +%s) ))
-    rest=${TESTS:-tests/test_cuda_backend.py tests/test_cuda_random.py tests/test_cuda_layout.py}
+    rest=${TESTS:-$CUDA_TESTS}
     # with TESTS_FIRST, an empty TESTS means every test was pending
     if [ -n "${TESTS_FIRST:-}" ] && [ -z "${TESTS:-}" ]; then rest=; fi
     if [ "$left" -gt 0 ] && [ -n "${rest// /}" ]; then

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import pytest
 import torch
 
@@ -24,3 +26,19 @@ def backend_params(device: torch.device = CPU) -> list:
 def cpu_backend(request) -> str:
     """Each backend that runs on the CPU."""
     return request.param
+
+
+@pytest.fixture(scope="module")
+def layout_op():
+    """torch.ops.crossdepth_ops.cuda_tiled_layout, or a skip where the extension is absent."""
+    lib = os.environ.get("CROSSDEPTH_OPS_CUDA_LIB")
+    if lib:  # a path given must load: an error here is a failure, not a skip
+        torch.ops.load_library(lib)
+    else:
+        from crossdepth_ops.backends import cuda  # noqa: F401  (registers the ops if built)
+    op = getattr(torch.ops.crossdepth_ops, "cuda_tiled_layout", None)
+    if op is None and lib:
+        pytest.fail(f"CROSSDEPTH_OPS_CUDA_LIB={lib} loaded, but holds no cuda_tiled_layout")
+    if op is None:
+        pytest.skip("the C++/CUDA extension is not built (or CROSSDEPTH_OPS_CUDA_LIB not set)")
+    return op

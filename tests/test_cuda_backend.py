@@ -1015,19 +1015,12 @@ def test_tiled_eight_warps_match_reference_on_rigs(monkeypatch, rig_grid, dtype)
     _assert_public_within_twice_eager(rig_grid, dtype)
 
 
-def _layout_op():
-    op = getattr(torch.ops.crossdepth_ops, "cuda_tiled_layout", None)
-    if op is None:
-        pytest.skip("the extension was built without cuda_tiled_layout")
-    return op
-
-
 @pytest.mark.parametrize("n", [100, 200, 400, 1000])
-def test_tiled_kernels_take_the_layout(monkeypatch, n):
+def test_tiled_kernels_take_the_layout(layout_op, monkeypatch, n):
     """Unset, the tiled forward and the tiled backward each run the layout cuda_tiled_layout
     reports for them (strip width, heads and warps per block; the two differ in W): bit for
     bit the results of forcing that layout."""
-    fwd, bwd, layout = _tiled_or_skip(), _tiled_bwd_or_skip(), _layout_op()
+    fwd, bwd, layout = _tiled_or_skip(), _tiled_bwd_or_skip(), layout_op
     grid = _dense_grid(n, 100, 1, 5, n_images=3, seed=n, invalid=0.0)
     q, k, v = _qkv(grid.n_tokens, 2, 32, torch.bfloat16, n)
     go = torch.randn_like(q)

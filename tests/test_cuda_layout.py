@@ -5,31 +5,13 @@ backward=False)`` returns [cells per strip S, heads per block G, strips, warps p
 pipelined staging 1|0]: host code of the extension, no tensors and no device, so it runs
 wherever the extension loads. The op comes from ``crossdepth_ops._C`` where it is built, or
 from the library at ``CROSSDEPTH_OPS_CUDA_LIB`` (``scripts/build_cuda_check.sh`` runs this file
-that way, in CI, against the CUDA torch it builds with). Skipped where neither is there.
+that way, in CI, against the CUDA torch it builds with): the ``layout_op`` fixture of
+conftest.py. Skipped where neither is there.
 """
 
 from __future__ import annotations
 
-import os
-
 import pytest
-import torch
-
-
-@pytest.fixture(scope="module")
-def layout_op():
-    """torch.ops.crossdepth_ops.cuda_tiled_layout, or a skip where the extension is absent."""
-    lib = os.environ.get("CROSSDEPTH_OPS_CUDA_LIB")
-    if lib:  # a path given must load: an error here is a failure, not a skip
-        torch.ops.load_library(lib)
-    else:
-        from crossdepth_ops.backends import cuda  # noqa: F401  (registers the ops if built)
-    op = getattr(torch.ops.crossdepth_ops, "cuda_tiled_layout", None)
-    if op is None and lib:
-        pytest.fail(f"CROSSDEPTH_OPS_CUDA_LIB={lib} loaded, but holds no cuda_tiled_layout")
-    if op is None:
-        pytest.skip("the C++/CUDA extension is not built (or CROSSDEPTH_OPS_CUDA_LIB not set)")
-    return op
 
 
 def _set_tiled_env(monkeypatch, **values: str | None) -> None:
