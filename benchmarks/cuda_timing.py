@@ -10,7 +10,7 @@ and the two backward kernels likewise (``bwd_warp_ms``, ``bwd_tiled_ms``; CROSSD
 below 1M also the warp kernels with the narrow lane choice (``fwd_warp_narrow_ms``,
 ``bwd_warp_narrow_ms``; CROSSDEPTH_OPS_CUDA_LANES=narrow, a no-op in builds without the choice),
 the tiled kernels with one head per block (``fwd_tiled_h1_ms``, ``bwd_tiled_h1_ms``;
-CROSSDEPTH_OPS_CUDA_TILED_HEADS=1) and with strips of 1, 2, 4 and 8 cells (``fwd_tiled_s4_ms``
+CROSSDEPTH_OPS_CUDA_TILED_HEADS=1) and with strips of 1, 2, 4, 8 and 16 cells (``fwd_tiled_s4_ms``
 ...; CROSSDEPTH_OPS_CUDA_TILED_STRIP), and in sorted space (``*_tiled_sorted_ms``,
 CROSSDEPTH_OPS_CUDA_TILED_SORTED=1; with one head per block ``*_tiled_sorted_h1_ms``), and
 with the warps per block forced (the tiled forward takes 8, or 4 where its strips are one
@@ -70,7 +70,7 @@ def bench(fn: Callable[[], object], iters: int = 200, warm: int = 20) -> float:
 # "tiled": ONLY_IN); "tiled_pipe*" the tiled kernels with their staging pipelined
 # everywhere (CROSSDEPTH_OPS_CUDA_TILED_PIPE=1: their own layouts, G = 4 forced, and W = 4
 # forced in the forward only, the backward's default), "tiled_plain" nowhere (=0; by default
-# the backward passes and the forward where S = 1 pipeline it).
+# the backward passes and the forward where S = 1 pipeline it; "tiled_plain_s8" with S = 8).
 # CUDA_TIMING_VARIANTS (comma-separated names) times a subset; "warp" and "tiled" always run
 # (the relative differences compare them).
 ALL_VARIANTS = {
@@ -78,7 +78,7 @@ ALL_VARIANTS = {
     "warp_narrow": {"CROSSDEPTH_OPS_CUDA_LANES": "narrow"},
     "tiled": {},
     "tiled_h1": {"CROSSDEPTH_OPS_CUDA_TILED_HEADS": "1"},
-    **{f"tiled_s{s}": {"CROSSDEPTH_OPS_CUDA_TILED_STRIP": str(s)} for s in (1, 2, 4, 8)},
+    **{f"tiled_s{s}": {"CROSSDEPTH_OPS_CUDA_TILED_STRIP": str(s)} for s in (1, 2, 4, 8, 16)},
     "tiled_sorted": {"CROSSDEPTH_OPS_CUDA_TILED_SORTED": "1"},
     "tiled_sorted_h1": {"CROSSDEPTH_OPS_CUDA_TILED_SORTED": "1",
                         "CROSSDEPTH_OPS_CUDA_TILED_HEADS": "1"},
@@ -87,6 +87,8 @@ ALL_VARIANTS = {
     **{f"tiled_w8_s{s}": {"CROSSDEPTH_OPS_CUDA_TILED_WARPS": "8",
                           "CROSSDEPTH_OPS_CUDA_TILED_STRIP": str(s)} for s in (2, 4)},
     "tiled_plain": {"CROSSDEPTH_OPS_CUDA_TILED_PIPE": "0"},
+    "tiled_plain_s8": {"CROSSDEPTH_OPS_CUDA_TILED_PIPE": "0",
+                       "CROSSDEPTH_OPS_CUDA_TILED_STRIP": "8"},
     "tiled_pipe": {"CROSSDEPTH_OPS_CUDA_TILED_PIPE": "1"},
     "tiled_pipe_h4": {"CROSSDEPTH_OPS_CUDA_TILED_PIPE": "1",
                       "CROSSDEPTH_OPS_CUDA_TILED_HEADS": "4"},
