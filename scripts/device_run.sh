@@ -7,6 +7,8 @@
 #   public API's time goes, scripts/profile_public.py on PUBLIC_CONFIG, default paper)
 #   TESTS  the test paths to run on the GPU (default: scripts/cuda_tests.sh's CUDA_TESTS)
 #   TESTS_FIRST  test ids run before TESTS, in a pytest run of their own (the pending ones)
+#   TEST_SHARDS  N > 1: TESTS' ids dealt round-robin to N pytest runs at once on the one GPU
+#                (logs tests_s0 .. tests_s<N-1>; default 1, one run)
 #   BENCH_ARGS  extra arguments of benchmarks.report (e.g. --configs paper,4x)
 #   BENCH2_ARGS  arguments of a second report run after the first (into $OUT/run/report2)
 #   SAN_TOOLS  compute-sanitizer tools (default: memcheck racecheck)
@@ -65,7 +67,19 @@ if has test; then
     # with TESTS_FIRST, an empty TESTS means every test was pending
     if [ -n "${TESTS_FIRST:-}" ] && [ -z "${TESTS:-}" ]; then rest=; fi
     if [ "$left" -gt 0 ] && [ -n "${rest// /}" ]; then
-        run_tests tests "$left" "$rest"
+        shards=${TEST_SHARDS:-1}
+        # shellcheck disable=SC2086
+        ids=$([ "$shards" -gt 1 ] && $PY -m pytest --co -q -p no:cacheprovider $rest 2> /dev/null | grep '::')
+        if [ -z "${ids:-}" ]; then
+            run_tests tests "$left" "$rest"
+        else  # the ids dealt round-robin to $shards pytest runs side by side on the one GPU
+            for i in $(seq 0 $(( shards - 1 ))); do
+                (export OMP_NUM_THREADS=$(( $(nproc) / shards ))
+                 run_tests "tests_s$i" "$left" \
+                     "$(awk -v n="$shards" -v i="$i" 'NR % n == i' <<< "$ids" | tr '\n' ' ')") &
+            done
+            wait
+        fi
     fi
     pack
 fi
