@@ -17,6 +17,7 @@
 #                                        #   run (no pending order, no sanitizers; H200: 392 s)
 #   bash scripts/device_next.sh all-tests-4x  # ~9.5 min: build, every CUDA test in two pytest
 #                                        #   runs at once (TEST_SHARDS=2), then 4x timing
+#   bash scripts/device_next.sh all-tests-short  # under 7 min: as all-tests-4x, 240 s of tests
 #   bash scripts/device_next.sh profile-4x  # ~5 min: build, torch.profiler per-kernel times at
 #                                        #   4x, then ncu on the 4x backward kernels
 #                                        #   (auto: the warp kernel; CROSSDEPTH_OPS_CUDA_BWD=tiled
@@ -26,7 +27,8 @@
 # then the rest in file order; report and goals run the benchmark report. Files come back
 # through scripts/device_call.sh ($OUT/all.tar.gz, summaries).
 # Pick the size from `status`'s budget_left_s: full, all-tests or all-tests-4x (timeout_s 600)
-# from 800 s, medium (timeout_s 450) from 620 s, warps (timeout_s 400) from 560 s, short (timeout_s 300)
+# from 800 s, medium (timeout_s 450) from 620 s, warps or all-tests-short (timeout_s 420) from
+# 540 s, short (timeout_s 300)
 # from 460 s, verify (timeout_s 340) from 450 s, warps-short or profile-4x (timeout_s 320)
 # from 440 s, goals (timeout_s 260) from 400 s, tiny (timeout_s 230) or warps-tiny
 # (timeout_s 170) from 360 s; below 360 s make no call (it is refused as too little time and
@@ -123,12 +125,19 @@ case $size in
         export CUDA_TIMING_CONFIGS=4x CUDA_TIMING_VARIANTS=$warps_variants
         direct="build test timing"
         ;;
+    all-tests-short)
+        # as all-tests-4x in under 7 minutes: 240 s of tests in two shards, 45 s of 4x timing
+        limit=400
+        export T_BUILD=110 T_TEST=240 T_TIMING=45 TEST_SHARDS=2
+        export CUDA_TIMING_CONFIGS=4x CUDA_TIMING_VARIANTS=$warps_variants
+        direct="build test timing"
+        ;;
     *)
-        echo "usage: device_next.sh full|medium|warps|warps-short|warps-tiny|verify|short|tiny|report|goals|all-tests|all-tests-4x|profile-4x"; exit 2 ;;
+        echo "usage: device_next.sh full|medium|warps|warps-short|warps-tiny|verify|short|tiny|report|goals|all-tests|all-tests-4x|all-tests-short|profile-4x"; exit 2 ;;
 esac
 # shellcheck disable=SC2086
 bash scripts/apply_patches.sh ${PATCHES:-} || exit 1
-if [ -n "$direct" ]; then  # report, goals, profile-4x, all-tests, all-tests-4x
+if [ -n "$direct" ]; then  # the direct sizes
     # shellcheck disable=SC2086
     exec bash scripts/device_call.sh "$limit" bash scripts/device_run.sh $direct
 fi
