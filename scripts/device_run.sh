@@ -73,8 +73,10 @@ if has test; then
         if [ -z "${ids:-}" ]; then
             run_tests tests "$left" "$rest"
         else  # the ids dealt round-robin to $shards pytest runs side by side on the one GPU
+            threads=$(( $(nproc) / shards ))
+            [ "$threads" -ge 1 ] || threads=1
             for i in $(seq 0 $(( shards - 1 ))); do
-                (export OMP_NUM_THREADS=$(( $(nproc) / shards ))
+                (export OMP_NUM_THREADS=$threads
                  run_tests "tests_s$i" "$left" \
                      "$(awk -v n="$shards" -v i="$i" 'NR % n == i' <<< "$ids" | tr '\n' ' ')") &
             done
