@@ -118,18 +118,17 @@ case $size in
         export T_BUILD=125 T_TEST=435
         direct="build test"  # no TESTS: device_run.sh's default test paths
         ;;
-    all-tests-4x)
-        # every CUDA test in two pytest runs side by side (TEST_SHARDS), then 4x timing
-        limit=575
-        export T_BUILD=125 T_TEST=330 T_TIMING=110 TEST_SHARDS=2
-        export CUDA_TIMING_CONFIGS=4x CUDA_TIMING_VARIANTS=$warps_variants
-        direct="build test timing"
-        ;;
-    all-tests-short)
-        # as all-tests-4x in under 7 minutes: 240 s of tests in two shards, 45 s of 4x timing
-        limit=400
-        export T_BUILD=110 T_TEST=240 T_TIMING=45 TEST_SHARDS=2
-        export CUDA_TIMING_CONFIGS=4x CUDA_TIMING_VARIANTS=$warps_variants
+    all-tests-4x|all-tests-short)
+        # every CUDA test in two pytest runs side by side (TEST_SHARDS), then 4x timing;
+        # short: under 7 minutes (240 s of tests, 45 s of timing)
+        if [ "$size" = all-tests-4x ]; then
+            limit=575
+            export T_BUILD=125 T_TEST=330 T_TIMING=110
+        else
+            limit=400
+            export T_BUILD=110 T_TEST=240 T_TIMING=45
+        fi
+        export TEST_SHARDS=2 CUDA_TIMING_CONFIGS=4x CUDA_TIMING_VARIANTS=$warps_variants
         direct="build test timing"
         ;;
     *)
@@ -147,7 +146,7 @@ fi
 # of its own first: within one run pytest groups the tests by the rig fixture's parameter, so
 # pending ids given first on the command line would still run in rig order); TESTS the plain
 # paths when collecting fails.
-ids=$(${PY:-python3} -m pytest --co -q -p no:cacheprovider $CUDA_TESTS 2> /dev/null | grep '::')
+ids=$(test_ids $CUDA_TESTS)
 TESTS_FIRST=
 if [ -z "$ids" ]; then
     TESTS=$CUDA_TESTS

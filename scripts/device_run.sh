@@ -69,7 +69,7 @@ if has test; then
     if [ "$left" -gt 0 ] && [ -n "${rest// /}" ]; then
         shards=${TEST_SHARDS:-1}
         # shellcheck disable=SC2086
-        ids=$([ "$shards" -gt 1 ] && $PY -m pytest --co -q -p no:cacheprovider $rest 2> /dev/null | grep '::')
+        ids=$([ "$shards" -gt 1 ] && test_ids $rest)
         if [ -z "${ids:-}" ]; then
             run_tests tests "$left" "$rest"
         else  # the ids dealt round-robin to $shards pytest runs side by side on the one GPU
