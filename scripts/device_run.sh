@@ -68,8 +68,13 @@ if has test; then
     if [ -n "${TESTS_FIRST:-}" ] && [ -z "${TESTS:-}" ]; then rest=; fi
     if [ "$left" -gt 0 ] && [ -n "${rest// /}" ]; then
         shards=${TEST_SHARDS:-1}
-        # shellcheck disable=SC2086
-        ids=$([ "$shards" -gt 1 ] && test_ids $rest)
+        ids=
+        if [ "$shards" -gt 1 ]; then
+            ids=$(tr -s ' ' '\n' <<< "$rest" | grep .)
+            # paths (not every entry a test id): collect their ids
+            # shellcheck disable=SC2086
+            if grep -qv '::' <<< "$ids"; then ids=$(test_ids $rest); fi
+        fi
         if [ -z "${ids:-}" ]; then
             run_tests tests "$left" "$rest"
         else  # the ids dealt round-robin to $shards pytest runs side by side on the one GPU
