@@ -862,13 +862,20 @@ def test_tiled_backward_forced_through_the_public_op(monkeypatch):
     _assert_tiled_like_warp(("dq", "dk", "dv"), tiled[2:], warp[2:], ref[2:])
 
 
+def _auto_rule_grids() -> tuple[CylinderGrid, CylinderGrid]:
+    """The auto rules' grids on either side of 32 expected keys per window: 50 (as the 4x rig:
+    400 tokens * 25 / 200 cells) and the paper rig's (about 3)."""
+    medium = _dense_grid(400, 40, 5, 5, n_images=4, seed=41)
+    points, image_id, _ = _rig_tokens("paper", 1)
+    return medium, cdo.build_grid(points.cuda(), image_id.cuda(), backend="cuda")
+
+
 def test_auto_backward_is_tiled_for_large_windows_only(monkeypatch):
     """Unset, the backward takes the tiled kernel where the forward does (many keys per
     window) and the warp kernel elsewhere: bit for bit the forced kernel's gradients."""
     _tiled_bwd_or_skip()
     large = _dense_grid(2000, 20, 4, 5, n_images=4, seed=31)  # 625 expected keys per window
-    points, image_id, _ = _rig_tokens("paper", 1)
-    small = cdo.build_grid(points.cuda(), image_id.cuda(), backend="cuda")  # about 3
+    _, small = _auto_rule_grids()  # about 3
     for grid, expected in ((large, "tiled"), (small, "warp")):
         q, k, v = _qkv(grid.n_tokens, 2, 32, torch.bfloat16, 37)
         go = torch.randn_like(q)
@@ -885,9 +892,7 @@ def test_auto_forward_is_tiled_from_32_expected_keys(monkeypatch):
     50, as the 4x rig: bit-equal to the forced tiled kernel) and the warp kernel below (the
     paper rig, about 3)."""
     _tiled_or_skip()
-    medium = _dense_grid(400, 40, 5, 5, n_images=4, seed=41)  # 400 * 25 / 200 cells = 50
-    points, image_id, _ = _rig_tokens("paper", 1)
-    small = cdo.build_grid(points.cuda(), image_id.cuda(), backend="cuda")
+    medium, small = _auto_rule_grids()
     monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_BWD", "warp")
     for grid, expected, other in ((medium, "tiled", "warp"), (small, "warp", "tiled")):
         q, k, v = _qkv(grid.n_tokens, 2, 32, torch.bfloat16, 43)
