@@ -870,21 +870,40 @@ def _auto_rule_grids() -> tuple[CylinderGrid, CylinderGrid]:
     return medium, cdo.build_grid(points.cuda(), image_id.cuda(), backend="cuda")
 
 
-def test_auto_backward_is_tiled_for_large_windows_only(monkeypatch):
-    """Unset, the backward takes the tiled kernel where the forward does (many keys per
-    window) and the warp kernel elsewhere: bit for bit the forced kernel's gradients."""
+def _assert_auto_picks(monkeypatch, var: str, cases, make_run) -> None:
+    """For each (grid, expected, other) of ``cases``, ``make_run(grid)`` (inputs drawn once)
+    returns a call whose tensors with CROSSDEPTH_OPS_CUDA_<var> unset are bit for bit those
+    with it forced to ``expected``, and not all equal to those with ``other``."""
+    name = f"CROSSDEPTH_OPS_CUDA_{var}"
+    for grid, expected, other in cases:
+        run = make_run(grid)
+        monkeypatch.delenv(name, raising=False)
+        auto = run()
+        monkeypatch.setenv(name, expected)
+        forced = run()
+        monkeypatch.setenv(name, other)
+        not_picked = run()
+        assert all(torch.equal(a, f) for a, f in zip(auto, forced, strict=True)), expected
+        assert any(not torch.equal(a, n) for a, n in zip(auto, not_picked, strict=True)), (
+            f"{other} gives the same bits: no evidence"
+        )
+
+
+def test_auto_backward_is_tiled_from_32_expected_keys(monkeypatch):
+    """Unset, the backward takes the tiled kernel where the forward does, from 32 expected
+    keys per window on (625, and 50 as the 4x rig), and the warp kernel below (the paper rig,
+    about 3): bit for bit the forced kernel's gradients, and not the other kernel's."""
     _tiled_bwd_or_skip()
     large = _dense_grid(2000, 20, 4, 5, n_images=4, seed=31)  # 625 expected keys per window
-    _, small = _auto_rule_grids()  # about 3
-    for grid, expected in ((large, "tiled"), (small, "warp")):
+    medium, small = _auto_rule_grids()
+
+    def make_run(grid):
         q, k, v = _qkv(grid.n_tokens, 2, 32, torch.bfloat16, 37)
         go = torch.randn_like(q)
-        monkeypatch.delenv("CROSSDEPTH_OPS_CUDA_BWD", raising=False)
-        auto = _fwd_bwd(q, k, v, grid, go, "cuda")
-        monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_BWD", expected)
-        forced = _fwd_bwd(q, k, v, grid, go, "cuda")
-        for a, f in zip(auto[2:], forced[2:], strict=True):
-            assert torch.equal(a, f), expected
+        return lambda: _fwd_bwd(q, k, v, grid, go, "cuda")[2:]
+
+    cases = ((large, "tiled", "warp"), (medium, "tiled", "warp"), (small, "warp", "tiled"))
+    _assert_auto_picks(monkeypatch, "BWD", cases, make_run)
 
 
 def test_auto_forward_is_tiled_from_32_expected_keys(monkeypatch):
@@ -894,16 +913,13 @@ def test_auto_forward_is_tiled_from_32_expected_keys(monkeypatch):
     _tiled_or_skip()
     medium, small = _auto_rule_grids()
     monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_BWD", "warp")
-    for grid, expected, other in ((medium, "tiled", "warp"), (small, "warp", "tiled")):
+
+    def make_run(grid):
         q, k, v = _qkv(grid.n_tokens, 2, 32, torch.bfloat16, 43)
-        monkeypatch.delenv("CROSSDEPTH_OPS_CUDA_FWD", raising=False)
-        auto = cdo.windowed_attention(q, k, v, grid, backend="cuda")
-        monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_FWD", expected)
-        forced = cdo.windowed_attention(q, k, v, grid, backend="cuda")
-        monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_FWD", other)
-        not_picked = cdo.windowed_attention(q, k, v, grid, backend="cuda")
-        assert torch.equal(auto, forced), expected
-        assert not torch.equal(auto, not_picked), f"{other} gives the same bits: no evidence"
+        return lambda: (cdo.windowed_attention(q, k, v, grid, backend="cuda"),)
+
+    cases = ((medium, "tiled", "warp"), (small, "warp", "tiled"))
+    _assert_auto_picks(monkeypatch, "FWD", cases, make_run)
 
 
 # ---------------------------------------------------------------------------------------

@@ -49,7 +49,7 @@ def _set_tiled_env(monkeypatch, **values: str | None) -> None:
         # unset (or not 4 or 8): the forward takes W = 8 where S > 1, else 4; the backward
         # passes W = 4
         (92_160, 360, 128, 5, None, None, False, (8, 4, 45 * 128, 8)),
-        (92_160, 360, 128, 5, None, None, True, (4, 4, 90 * 128, 4)),
+        (92_160, 360, 128, 5, None, None, True, (8, 4, 45 * 128, 4)),  # 4W tokens a strip
         (1_044_480, 360, 128, 5, None, None, False, (1, 2, 360 * 128, 4)),  # 1M: S = 1
         (1_044_480, 360, 128, 5, None, None, True, (1, 2, 360 * 128, 4)),
         (1_044_480, 360, 128, 5, "2", None, False, (2, 2, 180 * 128, 8)),  # forced S = 2
@@ -57,7 +57,12 @@ def _set_tiled_env(monkeypatch, **values: str | None) -> None:
         (10, 3, 2, 5, None, None, False, (1, 4, 3 * 2, 4)),  # no strip fits: S = 1, W = 4
         (10, 9, 2, 7, None, None, False, (3, 4, 3 * 2, 8)),  # clamped to S = 3: W = 8
         (92_160, 360, 128, 5, None, "x", False, (8, 4, 45 * 128, 8)),
-        (92_160, 360, 128, 5, None, "x", True, (4, 4, 90 * 128, 4)),
+        (92_160, 360, 128, 5, None, "x", True, (8, 4, 45 * 128, 4)),
+        # the backward passes: strips of at most 4 W tokens on average (16 with W = 4)
+        (184_320, 360, 128, 5, None, None, True, (4, 4, 90 * 128, 4)),  # 4 per cell
+        (184_320, 360, 128, 5, None, "4", False, (2, 4, 180 * 128, 4)),  # the forward: 2 W
+        (368_640, 360, 128, 5, None, None, True, (2, 4, 180 * 128, 4)),  # 8 per cell
+        (737_280, 360, 128, 5, None, None, True, (1, 4, 360 * 128, 4)),  # 16 per cell
         # forced W applies to the backward passes too
         (92_160, 360, 128, 5, None, "8", True, (8, 4, 45 * 128, 8)),
         (1_044_480, 360, 128, 5, None, "4", True, (1, 2, 360 * 128, 4)),
@@ -66,9 +71,10 @@ def _set_tiled_env(monkeypatch, **values: str | None) -> None:
 def test_tiled_layout_follows_mean_occupancy(layout_op, monkeypatch, tokens, n_theta, n_h,
                                              window, env, warps, backward, expected):
     """Strip width S: the largest of 8, 4, 2 with at most 2 W tokens per strip on average
-    (else 1), at most n_theta - 2r; heads per block G from the tiles per strip (8 heads,
-    C = 48) and the warps per block W (unless forced: the forward's 8, or 4 where S = 1, and
-    the backward's 4), with the plain staging (CROSSDEPTH_OPS_CUDA_TILED_PIPE=0)."""
+    in the forward, 4 W in the backward passes (else 1), at most n_theta - 2r; heads per
+    block G from the tiles per strip (8 heads, C = 48) and the warps per block W (unless
+    forced: the forward's 8, or 4 where S = 1, and the backward's 4), with the plain staging
+    (CROSSDEPTH_OPS_CUDA_TILED_PIPE=0)."""
     _set_tiled_env(monkeypatch, heads=None, pipe="0", strip=env, warps=warps)
     assert tuple(layout_op(tokens, 8, 48, n_theta, n_h, window, 1, backward)) == (*expected, 0)
     if not backward:  # the default argument is the forward's layout
@@ -82,19 +88,19 @@ def test_tiled_layout_follows_mean_occupancy(layout_op, monkeypatch, tokens, n_t
         ("1", 128, "0", None, None, False, (8, 1, 45 * 128, 8, 1)),  # C > 64: G = 1
         ("1", 48, "0", "4", None, False, (8, 4, 45 * 128, 8, 1)),  # a forced G stays
         ("1", 48, "1", None, None, False, (8, 4, 45 * 128, 8, 0)),  # sorted space: plain, G = 4
-        ("1", 48, "0", None, None, True, (4, 2, 90 * 128, 4, 1)),  # the backward: G = 2 as well
+        ("1", 48, "0", None, None, True, (8, 2, 45 * 128, 4, 1)),  # the backward: G = 2 as well
         # unset: the backward passes pipelined, the forward where S = 1 only
-        (None, 48, "0", None, None, True, (4, 2, 90 * 128, 4, 1)),
+        (None, 48, "0", None, None, True, (8, 2, 45 * 128, 4, 1)),
         (None, 48, "0", None, None, False, (8, 4, 45 * 128, 8, 0)),  # S = 8: plain, G = 4
         (None, 48, "0", None, "1", False, (1, 2, 360 * 128, 4, 1)),  # S = 1: pipelined
-        (None, 48, "1", None, None, True, (4, 4, 90 * 128, 4, 0)),  # sorted space: plain
-        ("0", 48, "0", None, None, True, (4, 4, 90 * 128, 4, 0)),  # forced off
+        (None, 48, "1", None, None, True, (8, 4, 45 * 128, 4, 0)),  # sorted space: plain
+        ("0", 48, "0", None, None, True, (8, 4, 45 * 128, 4, 0)),  # forced off
         ("0", 48, "0", None, "1", False, (1, 4, 360 * 128, 4, 0)),
         # C > 64 in the backward: the pipelined G is 1 (one buffer of 2 heads was the plain cap)
-        (None, 96, "0", None, None, True, (4, 1, 90 * 128, 4, 1)),
+        (None, 96, "0", None, None, True, (8, 1, 45 * 128, 4, 1)),
         (None, 96, "0", None, None, False, (8, 2, 45 * 128, 8, 0)),  # the forward: plain, G = 2
-        (None, 48, "0", "4", None, True, (4, 4, 90 * 128, 4, 1)),  # a forced G stays
-        ("1", 48, "1", None, None, True, (4, 4, 90 * 128, 4, 0)),  # sorted space wins over =1
+        (None, 48, "0", "4", None, True, (8, 4, 45 * 128, 4, 1)),  # a forced G stays
+        ("1", 48, "1", None, None, True, (8, 4, 45 * 128, 4, 0)),  # sorted space wins over =1
     ],
 )
 def test_tiled_pipelined_layout_caps_heads(layout_op, monkeypatch, pipe, dim, sorted_space,

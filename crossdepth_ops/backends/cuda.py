@@ -117,7 +117,7 @@ def windowed_attention_fwd(
     Windows of 32 expected keys or more (``T * window**2 >= 32 * n_cells``) with bf16/fp16
     inputs run the tiled tensor-core kernel (windowed_attention_fwd_tiled.cu);
     ``CROSSDEPTH_OPS_CUDA_FWD=warp|tiled`` forces one. The backward picks its tiled kernel
-    the same way from 128 expected keys (bf16/fp16, C <= 64; tile::kTiledBwdMinWindowKeys);
+    by the same rule (bf16/fp16, C <= 64; tile::kTiledBwdMinWindowKeys);
     ``CROSSDEPTH_OPS_CUDA_BWD=warp|tiled`` forces one.
 
     Args:

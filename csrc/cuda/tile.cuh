@@ -208,6 +208,15 @@ __device__ __forceinline__ int64_t window_position(int64_t idx, const int64_t* b
 template <int C>
 constexpr int kLd = C + 8;
 
+// Shared-memory stride (elements) between the staged tiles of consecutive heads: kKeyChunk
+// rows, padded by C mod 64 elements so that a key's G head rows, adjacent in global memory,
+// also follow each other in the banks (head stride = 2 C bytes mod 128). Unpadded (7,168 bytes
+// at C = 48, 0 mod 128) the eight 16-byte stores of a phase that crosses from one head to the
+// next hit the same banks twice. The padding is a multiple of 16 bytes (C is), so every tile
+// stays 16-byte aligned; the fragment reads (row stride kLd) are unchanged.
+template <int C>
+constexpr int kHeadStride = kKeyChunk * kLd<C> + C % 64;
+
 // The block past the last strip (blockIdx.x == n_strips) zeroes, for head h, the rows
 // (s * H + h) * C of a (and of b when not null) of the tokens sorted past offsets[n_cells],
 // and sets lse[s * H + h] = -inf when lse is not null.
@@ -411,18 +420,18 @@ __device__ __forceinline__ void stage_chunk_rows_sorted(int64_t k0, int64_t n_ke
       u1 = *reinterpret_cast<const uint4*>(ys1 + base);
       u2 = *reinterpret_cast<const uint4*>(ys2 + base);
     }
-    const int dst = (hh * kKeyChunk + key) * kLd<C> + vec * 8;
+    const int dst = hh * kHeadStride<C> + key * kLd<C> + vec * 8;
     *reinterpret_cast<uint4*>(sY1 + dst) = u1;
     *reinterpret_cast<uint4*>(sY2 + dst) = u2;
   }
 }
 
 // The whole block: for heads h0 .. h0 + n_heads - 1 (n_heads <= G), rows (s * H + h) * C of y1
-// and y2 of the chunk's tokens sTok into sY1 and sY2, head-major ([G][kKeyChunk][kLd<C>]), as
-// 16-byte vectors; zeros past the window. One key's heads are adjacent in memory, so a key's
-// G * C elements load as one contiguous run. Async: through cp.async (the same rows and zeros
-// into the same places), issued without waiting: the caller commits the group and waits
-// before its barrier.
+// and y2 of the chunk's tokens sTok into sY1 and sY2, head-major (G tiles kHeadStride<C>
+// apart, each [kKeyChunk][kLd<C>]), as 16-byte vectors; zeros past the window. One key's
+// heads are adjacent in memory, so a key's G * C elements load as one contiguous run. Async:
+// through cp.async (the same rows and zeros into the same places), issued without waiting:
+// the caller commits the group and waits before its barrier.
 template <typename scalar_t, int C, int G, int kThreads, bool Async = false>
 __device__ __forceinline__ void stage_chunk_rows(const int64_t* sTok,
                                                  const scalar_t* __restrict__ y1,
@@ -437,7 +446,7 @@ __device__ __forceinline__ void stage_chunk_rows(const int64_t* sTok,
     const int vec = i % VPR;
     const int64_t s = sTok[key];
     const bool ok = s >= 0 && hh < n_heads;
-    const int dst = (hh * kKeyChunk + key) * kLd<C> + vec * 8;
+    const int dst = hh * kHeadStride<C> + key * kLd<C> + vec * 8;
     if constexpr (Async) {
       const int64_t base = ok ? (s * H + h0 + hh) * C + vec * 8 : 0;
       cp_async_16(sY1 + dst, y1 + base, ok);
@@ -455,48 +464,57 @@ __device__ __forceinline__ void stage_chunk_rows(const int64_t* sTok,
   }
 }
 
-// The pipelined chunk loop of the tiled kernels (tiled_pipelined), for the whole block:
-// tokens(c) stages chunk c's tokens (threads tid < kKeyChunk, into token buffer c % 3; none
-// past the last chunk), rows(c) issues and commits chunk c's rows through cp.async (into row
-// buffer c & 1), consume(c) runs chunk c's products. Chunk c + 1's rows are in flight while c
-// is consumed, c + 2's tokens are staged after it: two barriers per chunk. The first barrier
-// also waits for whatever the block consumed before (the previous pass's chunks).
+// The pipelined chunk loop of the tiled kernels (tiled_pipelined), for the whole block, which
+// owns the buffer rotation (token buffer nb = c % 3, row buffer buf = c & 1) and calls, for
+// chunks c < n_chunks only: tokens(c, nb) to stage chunk c's tokens (the caller picks the
+// threads tid < kKeyChunk), rows(nb, buf) to issue and commit, through cp.async, the rows of
+// the tokens in token buffer nb into row buffer buf, consume(nb, buf) to run chunk c's
+// products. Chunk c + 1's rows are in flight while c is consumed, c + 2's tokens are staged
+// after it: two barriers per chunk. The first barrier also waits for whatever the block
+// consumed before (the previous pass's chunks).
 template <typename Tokens, typename Rows, typename Consume>
 __device__ __forceinline__ void for_each_chunk_pipelined(int64_t n_chunks, Tokens&& tokens,
                                                          Rows&& rows, Consume&& consume) {
+  const auto token_buf = [](int64_t c) { return static_cast<int>(c % 3); };
+  const auto row_buf = [](int64_t c) { return static_cast<int>(c & 1); };
+  const auto stage_tokens = [&](int64_t c) {
+    if (c < n_chunks) tokens(c, token_buf(c));
+  };
   __syncthreads();
-  tokens(0);
-  tokens(1);
+  stage_tokens(0);
+  stage_tokens(1);
   __syncthreads();
-  if (n_chunks > 0) rows(0);
+  if (n_chunks > 0) rows(token_buf(0), row_buf(0));
   for (int64_t c = 0; c < n_chunks; ++c) {
     if (c > 0) __syncthreads();  // chunk c - 1 consumed, tokens of c + 1 staged
     if (c + 1 < n_chunks) {
-      rows(c + 1);
+      rows(token_buf(c + 1), row_buf(c + 1));
       cp_async_wait<1>();  // this thread's copies of chunk c have landed
     } else {
       cp_async_wait<0>();
     }
     __syncthreads();  // everyone's copies of chunk c are visible
-    consume(c);
-    tokens(c + 2);
+    consume(token_buf(c), row_buf(c));
+    stage_tokens(c + 2);
   }
 }
 
-// d[nt] = A sY^T: the 16 rows' products with the chunk's 64 staged rows (8 n-tiles of 8).
-// B of n-tile nt, k-step ks is rows nt * 8 .. + 7, channels ks * 16 .. + 15 of sY as stored:
-// one ldmatrix_x4 per (n-tile pair, k-step) gives both n-tiles' fragments (matrix j: n-tile
-// nt + j / 2, channels + 8 (j & 1)); the kLd<C> stride keeps its eight rows conflict-free.
-template <typename scalar_t, int C>
+// d[nt] = A sY^T: the 16 rows' products with NK staged rows from sY (the chunk's 64, or a
+// part of them: NK / 8 n-tiles of 8). B of n-tile nt, k-step ks is rows nt * 8 .. + 7,
+// channels ks * 16 .. + 15 of sY as stored: one ldmatrix_x4 per (n-tile pair, k-step) gives
+// both n-tiles' fragments (matrix j: n-tile nt + j / 2, channels + 8 (j & 1)); the kLd<C>
+// stride keeps its eight rows conflict-free.
+template <typename scalar_t, int C, int NK = kKeyChunk>
 __device__ __forceinline__ void mma_rows_t(const uint32_t (&a)[C / 16][4],
                                            const scalar_t* sY, int gid, int tig,
-                                           float (&d)[kKeyChunk / 8][4]) {
+                                           float (&d)[NK / 8][4]) {
+  static_assert(NK % 16 == 0 && NK <= kKeyChunk, "n-tiles in pairs, within a chunk");
   const int lane = gid * 4 + tig;
   const int j = lane >> 3;
   // this lane's row address: row (j >> 1) * 8 + (lane & 7) of the n-tile pair, half j & 1
   const scalar_t* const row = sY + ((j >> 1) * 8 + (lane & 7)) * kLd<C> + (j & 1) * 8;
 #pragma unroll
-  for (int nt = 0; nt < kKeyChunk / 8; nt += 2) {
+  for (int nt = 0; nt < NK / 8; nt += 2) {
 #pragma unroll
     for (int e = 0; e < 4; ++e) d[nt][e] = d[nt + 1][e] = 0.0f;
 #pragma unroll
@@ -510,15 +528,18 @@ __device__ __forceinline__ void mma_rows_t(const uint32_t (&a)[C / 16][4],
   }
 }
 
-// acc += P sY: P the chunk's score tiles (D layout, rounded to scalar_t: tiles 2kk, 2kk + 1 are
-// the A fragment of chunk rows 16kk .. 16kk + 15), sY the staged (64, C) rows. B of k-step kk,
-// n-tile nt is sY's rows 16kk .. + 15, channels nt * 8 .. + 7, transposed: one transposing
-// ldmatrix_x4 per (k-step, n-tile pair) (matrix j: rows + 8 (j & 1), n-tile nt + j / 2).
-template <typename scalar_t, int C>
-__device__ __forceinline__ void mma_p_rows(const float (&p)[kKeyChunk / 8][4],
+// acc += P sY: P the score tiles of NK staged rows (D layout, rounded to scalar_t: tiles 2kk,
+// 2kk + 1 are the A fragment of rows 16kk .. 16kk + 15), sY those staged (NK, C) rows (the
+// chunk's 64, or a part of them). B of k-step kk, n-tile nt is sY's rows 16kk .. + 15,
+// channels nt * 8 .. + 7, transposed: one transposing ldmatrix_x4 per (k-step, n-tile pair)
+// (matrix j: rows + 8 (j & 1), n-tile nt + j / 2). The k-steps run in row order, so the
+// parts of a chunk taken in order add to acc what the whole chunk would, bit for bit.
+template <typename scalar_t, int C, int NK = kKeyChunk>
+__device__ __forceinline__ void mma_p_rows(const float (&p)[NK / 8][4],
                                            const scalar_t* sY, int gid, int tig,
                                            float (&acc)[C / 8][4]) {
   static_assert(C % 16 == 0, "n-tiles in pairs");
+  static_assert(NK % 16 == 0 && NK <= kKeyChunk, "k-steps of 16 rows, within a chunk");
   constexpr int LD = kLd<C>;
   scalar_t* const tag = nullptr;  // selects the pack2 / mma_16816 overload
   const int lane = gid * 4 + tig;
@@ -526,7 +547,7 @@ __device__ __forceinline__ void mma_p_rows(const float (&p)[kKeyChunk / 8][4],
   // this lane's row address: key row (j & 1) * 8 + (lane & 7) of the k-step, n-tile j >> 1
   const scalar_t* const row = sY + ((j & 1) * 8 + (lane & 7)) * LD + (j >> 1) * 8;
 #pragma unroll
-  for (int kk = 0; kk < kKeyChunk / 16; ++kk) {
+  for (int kk = 0; kk < NK / 16; ++kk) {
     const uint32_t pa[4] = {pack2(p[2 * kk][0], p[2 * kk][1], tag),
                             pack2(p[2 * kk][2], p[2 * kk][3], tag),
                             pack2(p[2 * kk + 1][0], p[2 * kk + 1][1], tag),
@@ -643,10 +664,12 @@ inline bool tiled_supported(const at::Tensor& q, int64_t window, int64_t n_cells
 // C = 48, benchmarks/results/timing_cuda_nvidia-h100_2026-12-15_strips.json): at 12.5 expected
 // keys (2x) the tiled forward took 0.229 ms against the warp kernel's 0.191 ms, at 50 (4x)
 // 1.10 against 1.73 ms, at 567 (1M) 36.5 against 196 ms; the tiled backward 2.77 against
-// 2.58 ms at 4x and 120 against 295 ms at 1M. So the forward switches at 32 keys, the
-// backward at 128.
+// 2.58 ms at 4x and 120 against 295 ms at 1M. With the backward's chunks taken in parts of
+// 32 keys (change 14) the tiled backward took 2.30 against the warp kernel's 2.61 ms at 4x
+// (H100, benchmarks/results/device_nvidia-h100_2026-12-22_0642_all-tests-short/). So both
+// switch at 32 keys.
 constexpr int64_t kTiledFwdMinWindowKeys = 32;
-constexpr int64_t kTiledBwdMinWindowKeys = 128;
+constexpr int64_t kTiledBwdMinWindowKeys = 32;
 
 inline bool large_windows(const at::Tensor& q, int64_t window, int64_t n_cells,
                           int64_t min_window_keys) {
@@ -673,7 +696,7 @@ inline bool use_tiled(const char* env, const at::Tensor& q, int64_t window, int6
 // (K and V in the forward and the dQ pass, Q and dO in the dK/dV pass).
 template <int C>
 constexpr size_t tiled_smem_bytes(int heads) {
-  return static_cast<size_t>(2) * heads * kKeyChunk * kLd<C> * 2;  // 16-bit elements
+  return static_cast<size_t>(2) * heads * kHeadStride<C> * 2;  // 16-bit elements
 }
 
 // Lets `kernel` launch with `bytes` of dynamic shared memory: where its static and dynamic
@@ -741,21 +764,28 @@ inline bool tiled_pipelined(TiledKernel kernel, int strip) {
 // block takes one strip, so S cells share one staged window: (S + 2r)(2r + 1) window cells
 // instead of S (2r + 1)^2, and a strip of S sparse cells fills 16-row tiles that one cell
 // would leave mostly empty. S from the mean occupancy T / n_cells (host values, no sync): the
-// largest of 8, 4, 2 whose strips hold at most 2 W tokens on average (8 with W = 4 warps per
-// block, 16 with 8), else 1; a strip's window must fit around the cylinder (S + 2r <=
-// n_theta), else S = 1.
+// largest of 8, 4, 2 whose strips hold at most 2 W tokens on average in the forward (8 with
+// W = 4 warps per block, 16 with 8) and 4 W in the backward passes, else 1; a strip's window
+// must fit around the cylinder (S + 2r <= n_theta), else S = 1. The backward's 4 W: on an
+// H100 at 4x (bf16, H = 8, C = 48, 2 tokens a cell, W = 4, chunks taken in parts of 32 keys;
+// benchmarks/results/device_nvidia-h100_2026-12-22_0642_all-tests-short/timing_cuda.json)
+// the backward took 2.03 ms with S = 8 against 2.30 with S = 4 and 2.47 with S = 16
+// (pipelined, the default; plain, as in sorted space or with CROSSDEPTH_OPS_CUDA_TILED_PIPE=0,
+// it took 2.63 with S = 8 against 2.29 with S = 4, but one rule for both keeps sorted space
+// bit-identical to token space).
 // CROSSDEPTH_OPS_CUDA_TILED_STRIP=1..16 forces one (tests, benchmarks; read on every call,
 // clamped to what fits). Results depend on S only through the order of the window's keys in
 // the online softmax (within the low-precision tolerance; deterministic for each S).
-inline int tiled_strip_cells(int64_t T, const WindowGeom& g, int warps) {
+inline int tiled_strip_cells(int64_t T, const WindowGeom& g, int warps, TiledKernel kernel) {
   int strip = 1;
   const char* env = std::getenv("CROSSDEPTH_OPS_CUDA_TILED_STRIP");
   const int forced = env != nullptr ? std::atoi(env) : 0;
   if (forced >= 1 && forced <= 16) {
     strip = forced;
   } else if (g.n_cells > 0) {
+    const int64_t per_warp = kernel == TiledKernel::kBackward ? 4 : 2;
     for (int s = 8; s >= 2; s /= 2) {
-      if (T * s <= 2 * warps * g.n_cells) {
+      if (T * s <= per_warp * warps * g.n_cells) {
         strip = s;
         break;
       }
@@ -812,7 +842,7 @@ inline TiledLayout tiled_layout(int64_t T, int64_t H, int64_t C, const WindowGeo
   TiledLayout l{};
   const int forced = forced_tiled_warps();
   l.warps = forced != 0 ? forced : kernel == TiledKernel::kForward ? 8 : 4;
-  l.strip = tiled_strip_cells(T, g, l.warps);
+  l.strip = tiled_strip_cells(T, g, l.warps, kernel);
   // Unforced, one-cell strips take 4 warps (see forced_tiled_warps). S = 1 with 8 warps is
   // S = 1 with 4 too (4 warps allow fewer tokens per strip, and a forced or clamped S is the
   // same for both), so only W and then G change.

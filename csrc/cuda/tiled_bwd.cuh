@@ -52,6 +52,13 @@ namespace {
 
 using namespace tile;
 
+// Keys of a chunk that a warp's products take at once (a part; 16, 32 or 64). The score and
+// dS tiles of a part hold NK / 2 registers a thread each: with parts of 32 keys the dK/dV
+// pass at C = 48 needs 167 registers a thread where the whole chunk took 234 (sm_90, bf16,
+// pipelined, ptxas; 3 blocks of 4 warps an SM instead of 2), the dQ pass 163 where it took
+// 168. The parts go in key order, so the results are bit-identical for every NK.
+constexpr int kBwdPartKeys = 32;
+
 // KV = false: the dQ pass (x1 = q, x2 = dO for rows; y1 = k, y2 = v staged; row stats).
 // KV = true:  the dK/dV pass (x1 = k, x2 = v for rows; y1 = q, y2 = dO staged; column stats).
 // PIPE: the staging pipelined as in the forward (tiled_pipelined; token space only): two
@@ -71,14 +78,15 @@ __global__ void __launch_bounds__(W * kWarpSize)
                                scalar_t* __restrict__ g1, scalar_t* __restrict__ g2) {
   static_assert(C % 16 == 0 && C <= kBwdMaxDim, "C must be a multiple of 16, at most 64");
   constexpr int NT = C / 8;
-  constexpr int NS = kKeyChunk / 8;
+  constexpr int NK = kBwdPartKeys;
   constexpr float kLog2e = 1.4426950408889634f;
-  constexpr int kHeadTile = kKeyChunk * kLd<C>;  // elements of one head's staged chunk
+  constexpr int kHeadTile = kHeadStride<C>;  // elements of one head's staged chunk
   const float scale_log2 = scale * kLog2e;
 
   constexpr int NR = PIPE ? 2 : 1;  // buffers of staged rows
   constexpr int NB = PIPE ? 3 : 1;  // buffers of chunk tokens
-  // sY1[NR][G][kKeyChunk][kLd<C>], then sY2 likewise (dynamic: more than 48 KB for G = 4).
+  // sY1[NR][G] tiles of kHeadStride<C> elements ([kKeyChunk][kLd<C>] and padding), then sY2
+  // likewise (dynamic: more than 48 KB for G = 4).
   extern __shared__ __align__(16) unsigned char tiled_smem[];
   scalar_t* const sY1 = reinterpret_cast<scalar_t*>(tiled_smem);
   scalar_t* const sY2 = sY1 + NR * G * kHeadTile;
@@ -152,29 +160,37 @@ __global__ void __launch_bounds__(W * kWarpSize)
                              const float (*d_b)[kKeyChunk]) {
       if (!active) return;
       const uint32_t okbits = chunk_mask(rt, col_b, img_b, len1, exclude_same_image, tig);
-      if (!__any_sync(0xffffffffu, okbits != 0u)) return;  // no pair in these 16 rows
-
-      float sc[NS][4], dp[NS][4];
-      mma_rows_t<scalar_t, C>(a1, sY1h, gid, tig, sc);
-      mma_rows_t<scalar_t, C>(a2, sY2h, gid, tig, dp);
-      // P and dS (sc becomes P, dp becomes dS); masked pairs give exactly 0.
+      // The chunk in parts of NK keys, in order (see kBwdPartKeys); a part with no pair in
+      // these 16 rows is skipped (its terms would all be exact zeros).
 #pragma unroll
-      for (int nt = 0; nt < NS; ++nt) {
+      for (int part = 0; part < kKeyChunk / NK; ++part) {
+        constexpr int kBits = NK / 8 * 4;  // okbits' bits of one part
+        constexpr uint32_t kPartMask = kBits == 32 ? ~0u : (1u << (kBits % 32)) - 1u;
+        const uint32_t bits = (okbits >> (part * kBits % 32)) & kPartMask;
+        if (!__any_sync(0xffffffffu, bits != 0u)) continue;
+        const int key0 = part * NK;
+        float sc[NK / 8][4], dp[NK / 8][4];
+        mma_rows_t<scalar_t, C, NK>(a1, sY1h + key0 * kLd<C>, gid, tig, sc);
+        mma_rows_t<scalar_t, C, NK>(a2, sY2h + key0 * kLd<C>, gid, tig, dp);
+        // P and dS (sc becomes P, dp becomes dS); masked pairs give exactly 0.
 #pragma unroll
-        for (int e = 0; e < 4; ++e) {
-          const int r = e >> 1;
-          const int key = nt * 8 + 2 * tig + (e & 1);
-          const bool ok = (okbits >> (nt * 4 + e)) & 1u;
-          const float l2 = KV ? lse_b[hh][key] : rlse[r];
-          const float d = KV ? d_b[hh][key] : rd[r];
-          const float p = ok ? exp2f(sc[nt][e] * scale_log2 - l2) : 0.0f;
-          sc[nt][e] = p;
-          dp[nt][e] = p * (dp[nt][e] - d);
+        for (int nt = 0; nt < NK / 8; ++nt) {
+#pragma unroll
+          for (int e = 0; e < 4; ++e) {
+            const int r = e >> 1;
+            const int key = key0 + nt * 8 + 2 * tig + (e & 1);
+            const bool ok = (bits >> (nt * 4 + e)) & 1u;
+            const float l2 = KV ? lse_b[hh][key] : rlse[r];
+            const float d = KV ? d_b[hh][key] : rd[r];
+            const float p = ok ? exp2f(sc[nt][e] * scale_log2 - l2) : 0.0f;
+            sc[nt][e] = p;
+            dp[nt][e] = p * (dp[nt][e] - d);
+          }
         }
+        // acc1 += dS Y1 (dQ += dS K, or dK += dS' Q); KV: acc2 += P Y2 (dV += P' dO).
+        mma_p_rows<scalar_t, C, NK>(dp, sY1h + key0 * kLd<C>, gid, tig, acc1);
+        if (KV) mma_p_rows<scalar_t, C, NK>(sc, sY2h + key0 * kLd<C>, gid, tig, acc2);
       }
-      // acc1 += dS Y1 (dQ += dS K, or dK += dS' Q); KV: acc2 += P Y2 (dV += P' dO).
-      mma_p_rows<scalar_t, C>(dp, sY1h, gid, tig, acc1);
-      if (KV) mma_p_rows<scalar_t, C>(sc, sY2h, gid, tig, acc2);
     };
     // Thread tid < kKeyChunk: chunk k0's token tid into token buffer nb (its index in token
     // space, its sorted position in sorted space), with (KV) lse and D indexed by it.
@@ -205,21 +221,16 @@ __global__ void __launch_bounds__(W * kWarpSize)
       const int64_t n_chunks = (n_cols + kKeyChunk - 1) / kKeyChunk;
       for_each_chunk_pipelined(
           n_chunks,
-          [&](int64_t c) {
-            if (tid < kKeyChunk && c < n_chunks) {
-              stage_tokens(c * kKeyChunk, static_cast<int>(c % 3));
-            }
+          [&](int64_t c, int nb) {
+            if (tid < kKeyChunk) stage_tokens(c * kKeyChunk, nb);
           },
-          [&](int64_t c) {
-            const int buf = static_cast<int>(c & 1);
+          [&](int nb, int buf) {
             stage_chunk_rows<scalar_t, C, G, W * kWarpSize, true>(
-                sTok[c % 3], y1, y2, H, h0, n_heads, sY1 + buf * G * kHeadTile,
+                sTok[nb], y1, y2, H, h0, n_heads, sY1 + buf * G * kHeadTile,
                 sY2 + buf * G * kHeadTile);
             cp_async_commit();
           },
-          [&](int64_t c) {
-            const int nb = static_cast<int>(c % 3);
-            const int buf = static_cast<int>(c & 1);
+          [&](int nb, int buf) {
             consume(rows1(buf), rows2(buf), sCol[nb], sImg[nb], sLse[nb], sD[nb]);
           });
     } else {

@@ -65,12 +65,13 @@ __global__ void __launch_bounds__(W * kWarpSize, tile_min_blocks(C, W))
   static_assert(C % 16 == 0 && C <= 128, "C must be a multiple of 16, at most 128");
   constexpr int NT = C / 8;          // n-tiles of the output
   constexpr int NS = kKeyChunk / 8;  // n-tiles of the scores of one chunk
-  constexpr int kHeadTile = kKeyChunk * kLd<C>;  // elements of one head's staged chunk
+  constexpr int kHeadTile = kHeadStride<C>;  // elements of one head's staged chunk
   constexpr float kNegInf = -std::numeric_limits<float>::infinity();
 
   constexpr int NR = PIPE ? 2 : 1;  // buffers of staged rows
   constexpr int NB = PIPE ? 3 : 1;  // buffers of chunk tokens
-  // sK[NR][G][kKeyChunk][kLd<C>], then sV likewise (dynamic: G = 4 passes 48 KB at C = 48).
+  // sK[NR][G] tiles of kHeadStride<C> elements ([kKeyChunk][kLd<C>] and padding), then sV
+  // likewise (dynamic: G = 4 passes 48 KB at C = 48).
   extern __shared__ __align__(16) unsigned char tiled_smem[];
   scalar_t* const sK = reinterpret_cast<scalar_t*>(tiled_smem);
   scalar_t* const sV = sK + NR * G * kHeadTile;
@@ -185,25 +186,19 @@ __global__ void __launch_bounds__(W * kWarpSize, tile_min_blocks(C, W))
       const int64_t n_chunks = (n_keys + kKeyChunk - 1) / kKeyChunk;
       for_each_chunk_pipelined(
           n_chunks,
-          [&](int64_t c) {
-            if (tid < kKeyChunk && c < n_chunks) {
-              const int nb = static_cast<int>(c % 3);
+          [&](int64_t c, int nb) {
+            if (tid < kKeyChunk) {
               stage_chunk_token(tid, c * kKeyChunk, n_keys, order, image_id, cell, sBegin,
                                 sStart, w.a, g.n_theta, sTok[nb], sImg[nb], sCol[nb]);
             }
           },
-          [&](int64_t c) {
-            const int buf = static_cast<int>(c & 1);
+          [&](int nb, int buf) {
             stage_chunk_rows<scalar_t, C, G, W * kWarpSize, true>(
-                sTok[c % 3], k, v, H, h0, n_heads, sK + buf * G * kHeadTile,
+                sTok[nb], k, v, H, h0, n_heads, sK + buf * G * kHeadTile,
                 sV + buf * G * kHeadTile);
             cp_async_commit();
           },
-          [&](int64_t c) {
-            const int nb = static_cast<int>(c % 3);
-            const int buf = static_cast<int>(c & 1);
-            consume(rows_k(buf), rows_v(buf), sCol[nb], sImg[nb]);
-          });
+          [&](int nb, int buf) { consume(rows_k(buf), rows_v(buf), sCol[nb], sImg[nb]); });
     } else {
       for (int64_t k0 = 0; k0 < n_keys; k0 += kKeyChunk) {
         __syncthreads();  // the previous chunk is consumed
