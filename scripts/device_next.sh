@@ -20,6 +20,8 @@
 #   bash scripts/device_next.sh all-tests-short  # under 7 min: as all-tests-4x, 240 s of tests
 #   bash scripts/device_next.sh tiled-tiny  # under 4 min: build, the tiled kernels' tests and the
 #                                        #   auto rules but the 4x rig's, in two runs, 4x timing
+#   bash scripts/device_next.sh tiled-verify  # under 7 min: as tiled-tiny, then memcheck and
+#                                        #   racecheck, then 4x and 1M timing
 #   bash scripts/device_next.sh profile-4x  # ~5 min: build, torch.profiler per-kernel times at
 #                                        #   4x, then ncu on the 4x backward kernels
 #                                        #   (auto: the warp kernel; CROSSDEPTH_OPS_CUDA_BWD=tiled
@@ -32,11 +34,11 @@
 # from 800 s, medium (timeout_s 450) from 620 s, warps (timeout_s 400) from 560 s,
 # all-tests-short (timeout_s 420) from 540 s, short (timeout_s 300) from 460 s, verify
 # (timeout_s 340) from 450 s, warps-short or profile-4x (timeout_s 320) from 440 s, goals
-# (timeout_s 260) from 400 s, tiled-tiny (timeout_s 240) from 380 s, tiny (timeout_s 230)
-# or warps-tiny (timeout_s 170) from 360 s; below 360 s make no call (refused as too little
-# time and still charged: at 359 s left, 2026-12-22, a refusal cost 180 s). A failed start
-# costs about 180 s (H100, then H200), so one failing from under 540 s ends the session's
-# device time. benchmarks/notes_cuda.md records each call and its cost.
+# (timeout_s 260) from 400 s, tiled-tiny (timeout_s 240) from 380 s, tiled-verify (timeout_s
+# 400) from 560 s, tiny (timeout_s 230) or warps-tiny (timeout_s 170) from 360 s; below 360 s
+# make no call (refused as too little time and still charged: at 359 s left, 2026-12-22, a
+# refusal cost 180 s). A failed start costs about 180 s (H100, then H200), so one failing from
+# under 540 s ends the session's device time. benchmarks/notes_cuda.md records each call and its cost.
 # PATCHES (space-separated patch files under scripts/patches/, the ones waiting for a GPU) are
 # applied to this copy of the tree first (scripts/apply_patches.sh), so the build, the test
 # ids and the pending list are the patched tree's (on the device its copy; locally, yours).
@@ -143,8 +145,17 @@ case $size in
         match_ids='tiled|test_auto_'
         skip_ids='\[4x-'
         ;;
+    tiled-verify)
+        # as tiled-tiny, then memcheck and racecheck, then 4x and 1M timing
+        limit=380
+        export T_BUILD=105 T_TEST=90 T_SANITIZE=45 T_TIMING=90 TEST_SHARDS=2
+        export CUDA_TIMING_CONFIGS=4x,1M CUDA_TIMING_VARIANTS=${TIMING_VARIANTS:-tiled_plain}
+        direct="build test sanitize timing"
+        match_ids='tiled|test_auto_'
+        skip_ids='\[4x-'
+        ;;
     *)
-        echo "usage: device_next.sh full|medium|warps|warps-short|warps-tiny|verify|short|tiny|report|goals|all-tests|all-tests-4x|all-tests-short|tiled-tiny|profile-4x"; exit 2 ;;
+        echo "usage: device_next.sh full|medium|warps|warps-short|warps-tiny|verify|short|tiny|report|goals|all-tests|all-tests-4x|all-tests-short|tiled-tiny|tiled-verify|profile-4x"; exit 2 ;;
 esac
 # shellcheck disable=SC2086
 bash scripts/apply_patches.sh ${PATCHES:-} || exit 1
