@@ -147,8 +147,8 @@ case $size in
         ;;
     tiled-verify)
         # as tiled-tiny, then memcheck and racecheck, then 4x and 1M timing
-        limit=380
-        export T_BUILD=105 T_TEST=90 T_SANITIZE=45 T_TIMING=90 TEST_SHARDS=2
+        limit=400
+        export T_BUILD=130 T_TEST=90 T_SANITIZE=45 T_TIMING=90 TEST_SHARDS=2
         export CUDA_TIMING_CONFIGS=4x,1M CUDA_TIMING_VARIANTS=${TIMING_VARIANTS:-tiled_plain}
         direct="build test sanitize timing"
         match_ids='tiled|test_auto_'
