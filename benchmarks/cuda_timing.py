@@ -63,7 +63,8 @@ def bench(fn: Callable[[], object], iters: int = 200, warm: int = 20) -> float:
 # Kernel variants timed side by side: name -> environment. "warp_narrow" is the warp kernel
 # with the narrow lane choice (CROSSDEPTH_OPS_CUDA_LANES=narrow; the same as "warp" in builds
 # without the wide lane groups); "tiled_h1" the tiled kernels with one head per block
-# (CROSSDEPTH_OPS_CUDA_TILED_HEADS=1, the block layout before change 6).
+# (CROSSDEPTH_OPS_CUDA_TILED_HEADS=1, the block layout before change 6), "tiled_h2" with two
+# (the 1M forward's G before change 17).
 # "tiled_s<S>" the tiled kernels with strips of S cells (CROSSDEPTH_OPS_CUDA_TILED_STRIP=S;
 # "tiled" is the automatic width); "tiled_w4" / "tiled_w8*" with four / eight warps per block
 # (CROSSDEPTH_OPS_CUDA_TILED_WARPS; "tiled_w4" only in the forward, where it can differ from
@@ -78,6 +79,7 @@ ALL_VARIANTS = {
     "warp_narrow": {"CROSSDEPTH_OPS_CUDA_LANES": "narrow"},
     "tiled": {},
     "tiled_h1": {"CROSSDEPTH_OPS_CUDA_TILED_HEADS": "1"},
+    "tiled_h2": {"CROSSDEPTH_OPS_CUDA_TILED_HEADS": "2"},
     **{f"tiled_s{s}": {"CROSSDEPTH_OPS_CUDA_TILED_STRIP": str(s)} for s in (1, 2, 4, 8, 16)},
     "tiled_sorted": {"CROSSDEPTH_OPS_CUDA_TILED_SORTED": "1"},
     "tiled_sorted_h1": {"CROSSDEPTH_OPS_CUDA_TILED_SORTED": "1",
