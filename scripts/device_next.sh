@@ -38,7 +38,8 @@
 # 400) from 560 s, tiny (timeout_s 230) or warps-tiny (timeout_s 170) from 360 s; below 360 s
 # make no call (refused as too little time and still charged: at 359 s left, 2026-12-22, a
 # refusal cost 180 s). A failed start costs about 180 s (H100, then H200), so one failing from
-# under 540 s ends the session's device time. benchmarks/notes_cuda.md records each call and its cost.
+# under 540 s ends the session's device time. benchmarks/notes_cuda.md records each call and
+# its cost.
 # PATCHES (space-separated patch files under scripts/patches/, the ones waiting for a GPU) are
 # applied to this copy of the tree first (scripts/apply_patches.sh), so the build, the test
 # ids and the pending list are the patched tree's (on the device its copy; locally, yours).
