@@ -136,22 +136,20 @@ case $size in
         export TEST_SHARDS=2 CUDA_TIMING_CONFIGS=4x CUDA_TIMING_VARIANTS=$warps_variants
         direct="build test timing"
         ;;
-    tiled-tiny)
+    tiled-tiny|tiled-verify)
         # the tiled kernels' tests and the auto rules but the 4x rig's (two shards; about
-        # 110 s of tests in one run on an H200, 2026-12-21), then 4x timing
-        limit=220
-        export T_BUILD=105 T_TEST=75 T_TIMING=40 TEST_SHARDS=2
-        export CUDA_TIMING_CONFIGS=4x CUDA_TIMING_VARIANTS=${TIMING_VARIANTS:-tiled_plain}
-        direct="build test timing"
-        match_ids='tiled|test_auto_'
-        skip_ids='\[4x-'
-        ;;
-    tiled-verify)
-        # as tiled-tiny, then memcheck and racecheck, then 4x and 1M timing
-        limit=400
-        export T_BUILD=130 T_TEST=90 T_SANITIZE=45 T_TIMING=90 TEST_SHARDS=2
-        export CUDA_TIMING_CONFIGS=4x,1M CUDA_TIMING_VARIANTS=${TIMING_VARIANTS:-tiled_plain}
-        direct="build test sanitize timing"
+        # 110 s of tests in one run on an H200, 2026-12-21), then 4x timing; verify: memcheck
+        # and racecheck between them, and 1M timing too
+        if [ "$size" = tiled-tiny ]; then
+            limit=220
+            export T_BUILD=105 T_TEST=75 T_TIMING=40 CUDA_TIMING_CONFIGS=4x
+            direct="build test timing"
+        else
+            limit=400
+            export T_BUILD=130 T_TEST=90 T_SANITIZE=45 T_TIMING=90 CUDA_TIMING_CONFIGS=4x,1M
+            direct="build test sanitize timing"
+        fi
+        export TEST_SHARDS=2 CUDA_TIMING_VARIANTS=${TIMING_VARIANTS:-tiled_plain}
         match_ids='tiled|test_auto_'
         skip_ids='\[4x-'
         ;;
