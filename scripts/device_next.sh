@@ -35,7 +35,7 @@
 # all-tests-short (timeout_s 420) from 540 s, short (timeout_s 300) from 460 s, verify
 # (timeout_s 340) from 450 s, warps-short or profile-4x (timeout_s 320) from 440 s, goals
 # (timeout_s 260) from 400 s, tiled-tiny (timeout_s 240) from 380 s, tiled-verify (timeout_s
-# 400) from 560 s, tiny (timeout_s 230) or warps-tiny (timeout_s 170) from 360 s; below 360 s
+# 540) from 620 s, tiny (timeout_s 230) or warps-tiny (timeout_s 170) from 360 s; below 360 s
 # make no call (refused as too little time and still charged: at 359 s left, 2026-12-22, a
 # refusal cost 180 s). A failed start costs about 180 s (H100, then H200), so one failing from
 # under 540 s ends the session's device time. benchmarks/notes_cuda.md records each call and
@@ -128,7 +128,7 @@ case $size in
         # short: under 7 minutes (240 s of tests, 45 s of timing)
         if [ "$size" = all-tests-4x ]; then
             limit=575
-            export T_BUILD=125 T_TEST=330 T_TIMING=110
+            export T_BUILD=180 T_TEST=330 T_TIMING=110
         else
             limit=400
             export T_BUILD=110 T_TEST=240 T_TIMING=45
@@ -145,8 +145,8 @@ case $size in
             export T_BUILD=105 T_TEST=75 T_TIMING=40 CUDA_TIMING_CONFIGS=4x
             direct="build test timing"
         else
-            limit=400
-            export T_BUILD=130 T_TEST=90 T_SANITIZE=45 T_TIMING=90 CUDA_TIMING_CONFIGS=4x,1M
+            limit=470
+            export T_BUILD=200 T_TEST=90 T_SANITIZE=45 T_TIMING=90 CUDA_TIMING_CONFIGS=4x,1M
             direct="build test sanitize timing"
         fi
         export TEST_SHARDS=2 CUDA_TIMING_VARIANTS=${TIMING_VARIANTS:-tiled_plain}

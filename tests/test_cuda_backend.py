@@ -1036,20 +1036,22 @@ def test_tiled_eight_warps_match_reference_on_rigs(monkeypatch, rig_grid, dtype)
     _assert_public_within_twice_eager(rig_grid, dtype)
 
 
+@pytest.mark.parametrize("dim", [32, 48])
 @pytest.mark.parametrize("n", [100, 200, 400, 1000])
-def test_tiled_kernels_take_the_layout(layout_op, monkeypatch, n):
+def test_tiled_kernels_take_the_layout(layout_op, monkeypatch, n, dim):
     """Unset, the tiled forward and the tiled backward each run the layout cuda_tiled_layout
     reports for them (strip width, heads and warps per block; the two differ in W): bit for
-    bit the results of forcing that layout."""
+    bit the results of forcing that layout. At C = 48 with 1000 tokens the forward's strips
+    are one cell, so it is pipelined with one head per block (tile::tiled_heads_per_block)."""
     fwd, bwd, layout = _tiled_or_skip(), _tiled_bwd_or_skip(), layout_op
     grid = _dense_grid(n, 100, 1, 5, n_images=3, seed=n, invalid=0.0)
-    q, k, v = _qkv(grid.n_tokens, 2, 32, torch.bfloat16, n)
+    q, k, v = _qkv(grid.n_tokens, 2, dim, torch.bfloat16, n)
     go = torch.randn_like(q)
-    scale = 32**-0.5
+    scale = dim**-0.5
     names = ("TILED_STRIP", "TILED_HEADS", "TILED_WARPS")
     for name in names:
         monkeypatch.delenv(f"CROSSDEPTH_OPS_CUDA_{name}", raising=False)
-    fwd_layout, bwd_layout = (layout(n, 2, 32, 100, 1, 5, 1, b) for b in (False, True))
+    fwd_layout, bwd_layout = (layout(n, 2, dim, 100, 1, 5, 1, b) for b in (False, True))
     auto = _tiled_fwd_bwd(fwd, bwd, q, k, v, go, grid, scale)
 
     def force(lay) -> None:

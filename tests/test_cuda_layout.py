@@ -92,7 +92,11 @@ def test_tiled_layout_follows_mean_occupancy(layout_op, monkeypatch, tokens, n_t
         # unset: the backward passes pipelined, the forward where S = 1 only
         (None, 48, "0", None, None, True, (8, 2, 45 * 128, 4, 1)),
         (None, 48, "0", None, None, False, (8, 4, 45 * 128, 8, 0)),  # S = 8: plain, G = 4
-        (None, 48, "0", None, "1", False, (1, 2, 360 * 128, 4, 1)),  # S = 1: pipelined
+        # S = 1: pipelined; C = 48: G = 1, so its two buffers leave room for 4 blocks an SM
+        (None, 48, "0", None, "1", False, (1, 1, 360 * 128, 4, 1)),
+        (None, 32, "0", None, "1", False, (1, 2, 360 * 128, 4, 1)),  # C = 32: 2 heads fit
+        (None, 48, "0", None, "1", True, (1, 2, 360 * 128, 4, 1)),  # the backward keeps 2
+        (None, 48, "0", "2", "1", False, (1, 2, 360 * 128, 4, 1)),  # a forced G stays
         (None, 48, "1", None, None, True, (8, 4, 45 * 128, 4, 0)),  # sorted space: plain
         ("0", 48, "0", None, None, True, (8, 4, 45 * 128, 4, 0)),  # forced off
         ("0", 48, "0", None, "1", False, (1, 4, 360 * 128, 4, 0)),
@@ -108,8 +112,10 @@ def test_tiled_pipelined_layout_caps_heads(layout_op, monkeypatch, pipe, dim, so
     """Pipelined (CROSSDEPTH_OPS_CUDA_TILED_PIPE=1, or unset for the backward passes and the
     forward with one-cell strips) the tiled layouts at 4x (T = 92,160, 8 heads) take at most
     2 heads per block (1 for C > 64) unless G is forced, so their two staged buffers fit where
-    one buffer of 4 heads did; sorted space and CROSSDEPTH_OPS_CUDA_TILED_PIPE=0 keep the
-    plain layout. The fifth element says whether the staging is pipelined (1) or plain (0)."""
+    one buffer of 4 heads did, and the forward with 4 warps a block at C = 48 takes 1 (room
+    for the 4 blocks an SM its registers are budgeted for); sorted space and
+    CROSSDEPTH_OPS_CUDA_TILED_PIPE=0 keep the plain layout. The fifth element says whether the
+    staging is pipelined (1) or plain (0)."""
     _set_tiled_env(monkeypatch, strip=strip, heads=heads, pipe=pipe, warps=None,
                    sorted=sorted_space)
     assert tuple(layout_op(92_160, 8, dim, 360, 128, 5, 1, backward)) == expected

@@ -205,8 +205,9 @@ __device__ __forceinline__ int64_t window_position(int64_t idx, const int64_t* b
 // --------------------------------------------------------------------- block building blocks
 
 // Shared-memory row stride (elements) of a staged (kKeyChunk, C) tile: conflict-free fragments.
+constexpr int64_t row_stride(int64_t C) { return C + 8; }
 template <int C>
-constexpr int kLd = C + 8;
+constexpr int kLd = static_cast<int>(row_stride(C));
 
 // Shared-memory stride (elements) between the staged tiles of consecutive heads: kKeyChunk
 // rows, padded by C mod 64 elements so that a key's G head rows, adjacent in global memory,
@@ -214,8 +215,9 @@ constexpr int kLd = C + 8;
 // at C = 48, 0 mod 128) the eight 16-byte stores of a phase that crosses from one head to the
 // next hit the same banks twice. The padding is a multiple of 16 bytes (C is), so every tile
 // stays 16-byte aligned; the fragment reads (row stride kLd) are unchanged.
+constexpr int64_t head_stride(int64_t C) { return kKeyChunk * row_stride(C) + C % 64; }
 template <int C>
-constexpr int kHeadStride = kKeyChunk * kLd<C> + C % 64;
+constexpr int kHeadStride = static_cast<int>(head_stride(C));
 
 // The block past the last strip (blockIdx.x == n_strips) zeroes, for head h, the rows
 // (s * H + h) * C of a (and of b when not null) of the tokens sorted past offsets[n_cells],
@@ -692,11 +694,11 @@ inline bool use_tiled(const char* env, const at::Tensor& q, int64_t window, int6
   return env_is(env, "tiled") || large_windows(q, window, n_cells, min_window_keys);
 }
 
-// Dynamic shared memory of a tiled kernel with `heads` heads per block: two staged chunks
-// (K and V in the forward and the dQ pass, Q and dO in the dK/dV pass).
-template <int C>
-constexpr size_t tiled_smem_bytes(int heads) {
-  return static_cast<size_t>(2) * heads * kHeadStride<C> * 2;  // 16-bit elements
+// Dynamic shared memory of a tiled kernel with `heads` heads per block and head dim C: two
+// staged chunks (K and V in the forward and the dQ pass, Q and dO in the dK/dV pass); the
+// pipelined kernels take twice this.
+constexpr size_t tiled_smem_bytes(int64_t C, int heads) {
+  return static_cast<size_t>(2) * heads * head_stride(C) * 2;  // 16-bit elements
 }
 
 // Lets `kernel` launch with `bytes` of dynamic shared memory: where its static and dynamic
@@ -801,11 +803,20 @@ inline int tiled_strip_cells(int64_t T, const WindowGeom& g, int warps, TiledKer
 // once per head. G is set from the mean strip occupancy S T / n_cells (host values, no sync):
 // 4 when a strip's tokens fit W / 4 tiles, 2 for W / 2, else 1; no more than H needs, at
 // most 2 for C > 64 (shared memory), and with `pipe` (tiled_pipelined) at most 2, 1 for
-// C > 64, unless forced. The result does not depend on G (same chunks, same
-// order, same arithmetic per row and head). CROSSDEPTH_OPS_CUDA_TILED_HEADS=1|2|4 forces one
-// (tests, benchmarks; read on every call).
+// C > 64. The pipelined forward with 4 warps a block also halves G until its two buffers take
+// at most kPipeFwdSmemBytes, so that the 4 blocks an SM its registers are budgeted for at
+// C <= 48 (tile_min_blocks) fit in shared memory: at C = 48 G = 1 (two buffers, 28.4 KiB;
+// with G = 2, 56.8 KiB and about 5 KiB of static arrays held an SM to 3 blocks); at C = 32
+// G = 2 fits. H100 at 1M (bf16, H = 8, C = 48, S = 1, 2026-12-22, benchmarks/results/
+// device_nvidia-h100_2026-12-22_0920_tiled-verify-bwd_chunk32/timing_cuda.json, the forward
+// unchanged by that patch): the forward took 28.6 ms with G = 1 against 33.1 ms with G = 2.
+// The backward passes, whose registers allow 3 blocks only, keep G = 2. All unless forced.
+// The result does not depend on G (same chunks, same order, same arithmetic per row and
+// head). CROSSDEPTH_OPS_CUDA_TILED_HEADS=1|2|4 forces one (tests, benchmarks; read on every
+// call).
+constexpr size_t kPipeFwdSmemBytes = 48 * 1024;
 inline int tiled_heads_per_block(int64_t T, int64_t H, int64_t C, int64_t n_cells, int strip,
-                                 int warps, bool pipe) {
+                                 int warps, bool pipe, TiledKernel kernel) {
   int heads = 1;
   const char* env = std::getenv("CROSSDEPTH_OPS_CUDA_TILED_HEADS");
   if (env != nullptr && (std::strcmp(env, "1") == 0 || std::strcmp(env, "2") == 0 ||
@@ -820,6 +831,9 @@ inline int tiled_heads_per_block(int64_t T, int64_t H, int64_t C, int64_t n_cell
     // shared memory where one buffer of 4 (2) heads was
     const int pipe_max = C > 64 ? 1 : 2;
     if (pipe && heads > pipe_max) heads = pipe_max;
+    if (pipe && kernel == TiledKernel::kForward && warps == 4 && tile_min_blocks(C, 4) == 4) {
+      while (heads > 1 && 2 * tiled_smem_bytes(C, heads) > kPipeFwdSmemBytes) heads /= 2;
+    }
   }
   if (C > 64 && heads > 2) heads = 2;
   return heads;
@@ -850,7 +864,7 @@ inline TiledLayout tiled_layout(int64_t T, int64_t H, int64_t C, const WindowGeo
   l.strips_per_row = (g.n_theta + l.strip - 1) / l.strip;
   l.n_strips = g.n_cells / g.n_theta * l.strips_per_row;
   l.pipe = tiled_pipelined(kernel, l.strip);
-  l.heads = tiled_heads_per_block(T, H, C, g.n_cells, l.strip, l.warps, l.pipe);
+  l.heads = tiled_heads_per_block(T, H, C, g.n_cells, l.strip, l.warps, l.pipe, kernel);
   return l;
 }
 

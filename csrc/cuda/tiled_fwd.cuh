@@ -248,7 +248,7 @@ void launch_fwd_tiled(const FwdTiledArgs& a) {
   const dim3 grid(static_cast<unsigned>(a.layout.n_strips + 1),
                   static_cast<unsigned>((H + G - 1) / G));
   const auto kernel = attention_fwd_tiled_kernel<scalar_t, C, G, W, PIPE>;
-  const size_t smem = tiled_smem_bytes<C>(G) * (PIPE ? 2 : 1);
+  const size_t smem = tiled_smem_bytes(C, G) * (PIPE ? 2 : 1);
   static std::atomic<uint64_t> smem_opted{0};
   allow_dynamic_smem(kernel, smem, a.q.get_device(), smem_opted);
   kernel<<<grid, W * kWarpSize, smem, at::cuda::getCurrentCUDAStream()>>>(
