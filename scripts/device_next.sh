@@ -7,6 +7,8 @@
 #   bash scripts/device_next.sh report   # ~10 min: the benchmark report on paper and 4x
 #   bash scripts/device_next.sh goals    # ~4 min: the report's goal rows only (ours, dense SDPA
 #                                        #   as PyTorch picks it, exact Flex) on paper and 4x
+#   bash scripts/device_next.sh goals-1M # ~6 min: 4x kernel timing, the goal rows, then ours
+#                                        #   at 1M (the forward against its floors)
 #   bash scripts/device_next.sh warps    # ~6 min: 4x/1M timing with the eight-warp tiled
 #                                        #   variants, then the CUDA tests (pending first) for 120 s
 #   bash scripts/device_next.sh warps-short  # ~5 min: as warps, tests for 60 s, memcheck only
@@ -30,16 +32,15 @@
 # ones listed in scripts/gpu_tests_pending.txt (when it exists: never run on a GPU) first,
 # then the rest in file order; report and goals run the benchmark report. Files come back
 # through scripts/device_call.sh ($OUT/all.tar.gz, summaries).
-# Pick the size from `status`'s budget_left_s: full, all-tests or all-tests-4x (timeout_s 600)
-# from 800 s, medium (timeout_s 450) from 620 s, warps (timeout_s 400) from 560 s,
-# all-tests-short (timeout_s 420) from 540 s, short (timeout_s 300) from 460 s, verify
-# (timeout_s 340) from 450 s, warps-short or profile-4x (timeout_s 320) from 440 s, goals
-# (timeout_s 260) from 400 s, tiled-tiny (timeout_s 240) from 380 s, tiled-verify (timeout_s
-# 540) from 620 s, tiny (timeout_s 230) or warps-tiny (timeout_s 170) from 360 s; below 360 s
-# make no call (refused as too little time and still charged: at 359 s left, 2026-12-22, a
-# refusal cost 180 s). A failed start costs about 180 s (H100, then H200), so one failing from
-# under 540 s ends the session's device time. benchmarks/notes_cuda.md records each call and
-# its cost.
+# Pick the size from `status`'s budget_left_s: full, all-tests or all-tests-4x (timeout_s 600) from
+# 800 s, medium (timeout_s 450) from 620 s, warps (timeout_s 400) from 560 s, all-tests-short
+# (timeout_s 420) from 540 s, short (timeout_s 300) from 460 s, verify (timeout_s 340) from 450 s,
+# goals-1M (timeout_s 450) from 560 s, warps-short or profile-4x (timeout_s 320) from 440 s, goals
+# (timeout_s 260) from 400 s, tiled-tiny (timeout_s 240) from 380 s, tiled-verify (timeout_s 540)
+# from 620 s, tiny (timeout_s 230) or warps-tiny (timeout_s 170) from 360 s; below 360 s make no
+# call (refused as too little time and still charged: at 359 s left, 2026-12-22, a refusal cost 180
+# s). A failed start costs about 180 s (H100, then H200), so one failing from under 540 s ends the
+# session's device time. benchmarks/notes_cuda.md records each call and its cost.
 # PATCHES (space-separated patch files under scripts/patches/, the ones waiting for a GPU) are
 # applied to this copy of the tree first (scripts/apply_patches.sh), so the build, the test
 # ids and the pending list are the patched tree's (on the device its copy; locally, yours).
@@ -104,13 +105,22 @@ case $size in
         export T_BUILD=120 T_BENCH=420 BENCH_ARGS="--configs paper,4x"
         direct="build bench"
         ;;
-    goals)
+    goals|goals-1M)
         limit=240
         # dense: PyTorch's own SDPA choice only (faster than flash-pinned at C = 48; with both,
         # the 100 s budget ran out before the 4x auto row on an H200, 2026-12-21 21:55)
         export T_BUILD=105 T_BENCH=135
         export BENCH_ARGS="--configs paper,4x --methods ours[cuda],sdpa_dense_auto,flex_exact --budget-s 110"
         direct="build bench"
+        if [ "$size" = goals-1M ]; then
+            # and the 1M rows of ours (the forward against its floors) in a second report,
+            # and the 4x kernels' timing (cuda_timing.py, with dense SDPA) before both
+            limit=430
+            export T_BUILD=200 T_TIMING=60 CUDA_TIMING_CONFIGS=4x
+            export CUDA_TIMING_VARIANTS=${TIMING_VARIANTS:-tiled_plain}
+            export T_BENCH2=90 BENCH2_ARGS="--configs 1M --methods ours[cuda] --budget-s 60"
+            direct="build timing bench"
+        fi
         ;;
     profile-4x)
         limit=290
@@ -154,7 +164,7 @@ case $size in
         skip_ids='\[4x-'
         ;;
     *)
-        echo "usage: device_next.sh full|medium|warps|warps-short|warps-tiny|verify|short|tiny|report|goals|all-tests|all-tests-4x|all-tests-short|tiled-tiny|tiled-verify|profile-4x"; exit 2 ;;
+        echo "usage: device_next.sh full|medium|warps|warps-short|warps-tiny|verify|short|tiny|report|goals|goals-1M|all-tests|all-tests-4x|all-tests-short|tiled-tiny|tiled-verify|profile-4x"; exit 2 ;;
 esac
 # shellcheck disable=SC2086
 bash scripts/apply_patches.sh ${PATCHES:-} || exit 1
