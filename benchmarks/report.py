@@ -685,7 +685,8 @@ def _row_key(r: dict[str, Any]) -> tuple[str, str, str]:
 def merge_results(paths: Iterable[Path]) -> dict[str, Any]:
     """Rows of several results files (later files replace earlier rows of the same config,
     method and pass, except that a row that did not run never replaces one that did); meta
-    of the first, with the union of configs and checks."""
+    of the first, with the union of configs and checks and the newest source's date (so the
+    merged file is named after its newest rows and never overwrites its first source)."""
     merged: dict[str, Any] | None = None
     for path in paths:
         data = json.loads(Path(path).read_text())
@@ -705,6 +706,7 @@ def merge_results(paths: Iterable[Path]) -> dict[str, Any]:
             merged["meta"]["neighbor_checks"] = {**merged["meta"].get("neighbor_checks", {}),
                                                  **data["meta"].get("neighbor_checks", {})}
         merged["meta"]["sources"].append(str(path))
+        merged["meta"]["date"] = max(merged["meta"]["date"], data["meta"]["date"])
     if merged is None:
         raise SystemExit("--from-json: no files given")
     merged["rows"].sort(key=lambda r: (_config_size(r["config"]), r["config"]))

@@ -101,6 +101,30 @@ def test_report_stopped_midway_leaves_its_rows_for_from_json(tmp_path, monkeypat
     assert len(json.loads(path.read_text())["rows"]) == 2
 
 
+
+def test_from_json_merge_is_named_after_its_newest_source(tmp_path):
+    """Merging an older results file with newer ones writes a new file (the newest source's
+    date, "_merged"), leaves the sources as they were, and keeps the newer rows."""
+    def result(date, time_s):
+        return {"meta": {"device": "cpu", "card": "test card", "date": date, "dtype": "bf16",
+                         "heads": 8, "head_dim": 48, "command": f"run at {date}"},
+                "rows": [{"config": "paper", "n_frames": 1, "method": "ours[torch]",
+                          "exact": True, "pass": "fwd", "dtype": "bf16", "status": "ok",
+                          "time_s": time_s, "n_tokens": 10, "pairs": 20,
+                          "mean_candidates": 2.0, "max_candidates": 3, "k_max": 2,
+                          "peak_bytes": 1024}]}
+    old, new = tmp_path / "old.json", tmp_path / "new.json"
+    old.write_text(json.dumps(result("2026-12-22-084736", 2e-3)))
+    new.write_text(json.dumps(result("2026-12-22-112519", 1e-3)))
+    before = old.read_text()
+    assert report.main(["--from-json", str(old), str(new), "--out", str(tmp_path)]) == 0
+    (path,) = tmp_path.glob("report_*_merged.json")
+    assert path.name == "report_cpu_test-card_20261222112519_merged.json"
+    assert old.read_text() == before
+    merged = json.loads(path.read_text())
+    assert [r["time_s"] for r in merged["rows"]] == [1e-3]
+    assert merged["meta"]["commands"] == ["run at 2026-12-22-084736", "run at 2026-12-22-112519"]
+
 def test_a_wrong_exact_method_is_flagged_in_the_table_and_the_headline():
     def row(method, diff, ref="ours[torch]"):
         return {"config": "4x", "n_frames": 1, "method": method, "exact": True, "pass": "fwd",
