@@ -101,7 +101,6 @@ def test_report_stopped_midway_leaves_its_rows_for_from_json(tmp_path, monkeypat
     assert len(json.loads(path.read_text())["rows"]) == 2
 
 
-
 def test_from_json_merge_is_named_after_its_newest_source(tmp_path):
     """Merging an older results file with newer ones writes a new file (the newest source's
     date, "_merged"), leaves the sources as they were, and keeps the newer rows."""
@@ -124,6 +123,7 @@ def test_from_json_merge_is_named_after_its_newest_source(tmp_path):
     merged = json.loads(path.read_text())
     assert [r["time_s"] for r in merged["rows"]] == [1e-3]
     assert merged["meta"]["commands"] == ["run at 2026-12-22-084736", "run at 2026-12-22-112519"]
+
 
 def test_a_wrong_exact_method_is_flagged_in_the_table_and_the_headline():
     def row(method, diff, ref="ours[torch]"):
