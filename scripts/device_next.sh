@@ -24,9 +24,6 @@
 #                                        #   auto rules but the 4x rig's, in two runs, 4x timing
 #   bash scripts/device_next.sh tiled-verify  # under 7 min: as tiled-tiny, then memcheck and
 #                                        #   racecheck, then 4x and 1M timing
-#   bash scripts/device_next.sh rows-tiny  # under 5 min (timeout_s 330, from 370 s): build, the
-#                                        #   two-row strips' tests (PATCHES=.../block_rows.patch),
-#                                        #   4x timing with tiled_r2
 #   bash scripts/device_next.sh profile-4x  # ~5 min: build, torch.profiler per-kernel times at
 #                                        #   4x, then ncu on the 4x backward kernels
 #                                        #   (auto: the warp kernel; CROSSDEPTH_OPS_CUDA_BWD=tiled
@@ -166,18 +163,8 @@ case $size in
         match_ids='tiled|test_auto_'
         skip_ids='\[4x-'
         ;;
-    rows-tiny)
-        # strips of two grid rows (scripts/patches/block_rows.patch): their GPU tests and the
-        # layout test in two shards, then 4x timing with tiled_r2 (and the defaults)
-        limit=300
-        export T_BUILD=170 T_TEST=60 T_TIMING=55 CUDA_TIMING_CONFIGS=4x TEST_SHARDS=2
-        export CUDA_TIMING_VARIANTS=${TIMING_VARIANTS:-tiled_r2}
-        match_ids='block_rows|take_the_layout'
-        skip_ids='\[4x-'
-        direct="build test timing"
-        ;;
     *)
-        echo "usage: device_next.sh full|medium|warps|warps-short|warps-tiny|verify|short|tiny|report|goals|goals-1M|all-tests|all-tests-4x|all-tests-short|tiled-tiny|tiled-verify|rows-tiny|profile-4x"; exit 2 ;;
+        echo "usage: device_next.sh full|medium|warps|warps-short|warps-tiny|verify|short|tiny|report|goals|goals-1M|all-tests|all-tests-4x|all-tests-short|tiled-tiny|tiled-verify|profile-4x"; exit 2 ;;
 esac
 # shellcheck disable=SC2086
 bash scripts/apply_patches.sh ${PATCHES:-} || exit 1
