@@ -106,13 +106,15 @@ case $size in
         direct="build bench"
         ;;
     goals|goals-1M)
-        limit=240
         # dense: PyTorch's own SDPA choice only (faster than flash-pinned at C = 48; with both,
         # the 100 s budget ran out before the 4x auto row on an H200, 2026-12-21 21:55)
-        export T_BUILD=105 T_BENCH=135
+        export T_BENCH=135
         export BENCH_ARGS="--configs paper,4x --methods ours[cuda],sdpa_dense_auto,flex_exact --budget-s 110"
-        direct="build bench"
-        if [ "$size" = goals-1M ]; then
+        if [ "$size" = goals ]; then
+            limit=240
+            export T_BUILD=105
+            direct="build bench"
+        else
             # and the 1M rows of ours (the forward against its floors) in a second report,
             # and the 4x kernels' timing (cuda_timing.py, with dense SDPA) before both
             limit=430

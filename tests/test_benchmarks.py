@@ -101,17 +101,21 @@ def test_report_stopped_midway_leaves_its_rows_for_from_json(tmp_path, monkeypat
     assert len(json.loads(path.read_text())["rows"]) == 2
 
 
+def _fwd_row(method: str, **fields) -> dict:
+    """A finished exact bf16 forward row of a results file (4x unless `fields` say otherwise)."""
+    return {"config": "4x", "n_frames": 1, "method": method, "exact": True, "pass": "fwd",
+            "dtype": "bf16", "status": "ok", "time_s": 1e-3, "n_tokens": 10, "pairs": 20,
+            "mean_candidates": 2.0, "max_candidates": 3, "k_max": 2, "peak_bytes": 1024,
+            **fields}
+
+
 def test_from_json_merge_is_named_after_its_newest_source(tmp_path):
     """Merging an older results file with newer ones writes a new file (the newest source's
     date, "_merged"), leaves the sources as they were, and keeps the newer rows."""
     def result(date, time_s):
         return {"meta": {"device": "cpu", "card": "test card", "date": date, "dtype": "bf16",
                          "heads": 8, "head_dim": 48, "command": f"run at {date}"},
-                "rows": [{"config": "paper", "n_frames": 1, "method": "ours[torch]",
-                          "exact": True, "pass": "fwd", "dtype": "bf16", "status": "ok",
-                          "time_s": time_s, "n_tokens": 10, "pairs": 20,
-                          "mean_candidates": 2.0, "max_candidates": 3, "k_max": 2,
-                          "peak_bytes": 1024}]}
+                "rows": [_fwd_row("ours[torch]", config="paper", time_s=time_s)]}
     old, new = tmp_path / "old.json", tmp_path / "new.json"
     old.write_text(json.dumps(result("2026-12-22-084736", 2e-3)))
     new.write_text(json.dumps(result("2026-12-22-112519", 1e-3)))
@@ -127,10 +131,7 @@ def test_from_json_merge_is_named_after_its_newest_source(tmp_path):
 
 def test_a_wrong_exact_method_is_flagged_in_the_table_and_the_headline():
     def row(method, diff, ref="ours[torch]"):
-        return {"config": "4x", "n_frames": 1, "method": method, "exact": True, "pass": "fwd",
-                "dtype": "bf16", "status": "ok", "time_s": 1e-3, "max_rel_diff": diff,
-                "check_ref": ref, "n_tokens": 10, "pairs": 20, "mean_candidates": 2.0,
-                "max_candidates": 3, "k_max": 2, "peak_bytes": 1024}
+        return _fwd_row(method, max_rel_diff=diff, check_ref=ref)
 
     rows = [row("ours[torch]", 0.0, ref="ours[torch]"), row("ours[cuda]", 3e-5),
             row("sdpa_masked", 2.7)]
