@@ -956,6 +956,36 @@ def test_tiled_strips_match_reference(monkeypatch, n, n_theta, n_h, window, n_fr
                              lambda q, k, v, go, m=mask: _dense_lowp_grads(q, k, v, m, go))
 
 
+@pytest.mark.parametrize("sorted_space", ["0", "1"])
+@pytest.mark.parametrize(
+    ("n", "n_theta", "n_h", "window"),
+    [
+        (3000, 64, 32, 31),  # 31 window rows: every lane of the reading warp but one has a row
+        (2000, 20, 40, 31),  # rows narrower than the window: each one range, wrapped or not
+        (2500, 48, 12, 21),  # rows clipped at the top and bottom of the grid
+    ],
+)
+def test_tiled_large_windows_match_reference(monkeypatch, n, n_theta, n_h, window,
+                                             sorted_space):
+    """Windows up to the tiled kernels' largest (31, up to 31 rows whose bounds one warp's
+    lanes read at once and compact with a scan, tile::window_bounds) match the reference,
+    forward and backward, with strips of 1 and 8 cells and the forward plain and pipelined,
+    in token and in sorted space."""
+    fwd, bwd = _tiled_or_skip(), _tiled_bwd_or_skip()
+    monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_SORTED", sorted_space)
+    grid = _dense_grid(n, n_theta, n_h, window, n_images=3, seed=n + window)
+    mask = _dense_mask(grid)
+    for strip, pipe in (("1", None), ("8", "0"), ("8", "1")):
+        monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_STRIP", strip)
+        if pipe is None:
+            monkeypatch.delenv("CROSSDEPTH_OPS_CUDA_TILED_PIPE", raising=False)
+        else:
+            monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_PIPE", pipe)
+        _check_tiled(fwd, grid, 2, 32, torch.bfloat16, n)
+        _check_tiled_bwd(bwd, grid, 2, 32, torch.bfloat16, n,
+                         lambda q, k, v, go, m=mask: _dense_lowp_grads(q, k, v, m, go))
+
+
 _TILED_OUTPUTS = ("out", "lse", "dq", "dk", "dv")
 
 

@@ -161,21 +161,63 @@ __device__ __forceinline__ int cell_window_len(const WindowGeom& g) {
   return static_cast<int>(d_hi + g.r + 1);
 }
 
-// Thread 0 writes the window `w` as non-empty ranges of sorted positions: range i is
-// [begin[i], begin[i] + start[i + 1] - start[i]), start[0] = 0; returns (via *n) their count.
-__device__ __forceinline__ void window_ranges(const WindowRows& w,
-                                              const int64_t* __restrict__ offsets,
-                                              int64_t* begin, int64_t* start, int* n) {
-  int count = 0;
-  start[0] = 0;
-  for_each_row_range(w, offsets, [&](int64_t b, int64_t e) {
-    if (e > b) {
-      begin[count] = b;
-      start[count + 1] = start[count] + (e - b);
-      ++count;
+// The window `w` as non-empty ranges of sorted positions, written by one warp: range i is
+// [begin[i], begin[i] + start[i + 1] - start[i]), start[0] = 0, *n their count, in the order
+// of for_each_row_range (rows ascending, part 0 before part 1). Two steps, so that a kernel
+// can issue other loads between them: window_bounds (every lane of the warp: lane i reads row
+// i's two parts, all rows in one round of loads; n_rows <= 32 since the window is <= 31,
+// kMaxRanges) and store_window_ranges (a scan over the lanes puts each non-empty range in its
+// place). Before change 19 thread 0 walked the rows one after another: n_rows dependent rounds
+// of loads (sm_90 SASS: one loop iteration a row) while the block waited at its barrier.
+struct LaneRanges {
+  int64_t b[2];
+  int64_t e[2];
+};
+
+__device__ __forceinline__ LaneRanges window_bounds(const WindowRows& w,
+                                                    const int64_t* __restrict__ offsets,
+                                                    int lane) {
+  LaneRanges r{{0, 0}, {0, 0}};
+  if (lane < w.n_rows) {
+#pragma unroll
+    for (int part = 0; part < 2; ++part) w.range(lane, part, offsets, &r.b[part], &r.e[part]);
+  }
+  return r;
+}
+
+// Every lane of the warp that called window_bounds; returns the window's key count
+// (start[*n]) on every lane.
+__device__ __forceinline__ int64_t store_window_ranges(const LaneRanges& r, int lane,
+                                                       int64_t* begin, int64_t* start, int* n) {
+  int64_t len[2];
+#pragma unroll
+  for (int part = 0; part < 2; ++part) len[part] = r.e[part] > r.b[part] ? r.e[part] - r.b[part] : 0;
+  const int cnt = (len[0] > 0 ? 1 : 0) + (len[1] > 0 ? 1 : 0);
+  int cnt_incl = cnt;              // inclusive scans over the lanes
+  int64_t len_incl = len[0] + len[1];
+#pragma unroll
+  for (int d = 1; d < kWarpSize; d <<= 1) {
+    const int c = __shfl_up_sync(0xffffffffu, cnt_incl, d);
+    const int64_t l = __shfl_up_sync(0xffffffffu, len_incl, d);
+    if (lane >= d) {
+      cnt_incl += c;
+      len_incl += l;
     }
-  });
-  *n = count;
+  }
+  int pos = cnt_incl - cnt;
+  int64_t at = len_incl - len[0] - len[1];
+#pragma unroll
+  for (int part = 0; part < 2; ++part) {
+    if (len[part] > 0) {
+      begin[pos] = r.b[part];
+      at += len[part];
+      start[pos + 1] = at;
+      ++pos;
+    }
+  }
+  if (lane == 0) start[0] = 0;
+  if (lane == kWarpSize - 1) *n = cnt_incl;
+  return __shfl_sync(0xffffffffu, len_incl, kWarpSize - 1);
 }
 
 // A key of column x (strip coordinates: (u - a) mod n_theta) is in the window of a row of

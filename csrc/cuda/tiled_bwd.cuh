@@ -116,36 +116,51 @@ __global__ void __launch_bounds__(W * kWarpSize)
     return;
   }
   const Strip st = strip_of(b, strip, strips_per_row, g);
+  const WindowRows w = strip_rows(st, g);
+  // Warp 0's lanes read the window's row bounds (lanes of the other warps read none), in the
+  // same round of loads as the strip's own range.
+  const LaneRanges bounds = window_bounds(w, offsets, warp == 0 ? lane : kWarpSize);
   const int64_t qb = offsets[st.c0];
   const int64_t qe = offsets[st.c0 + st.n];
   if (qb == qe) return;  // block-uniform: an empty strip
-  const WindowRows w = strip_rows(st, g);
   const int len1 = cell_window_len(g);
-  if (tid == 0) window_ranges(w, offsets, sBegin, sStart, &sRanges);
+
+  // Work units: (16-row tile, head) pairs (tile_units), one per warp per pass. A unit's rows
+  // (tokens, A fragments, the dQ pass's lse and D) are loaded by load_rows; the first pass's
+  // before the barrier below, so that they are in flight while warp 0 stores the ranges.
+  const int64_t n_units = tile_units(qb, qe, n_heads);
+  TileUnit u = tile_unit(0, warp, n_units, n_heads, qb);
+  RowTokens rt;
+  float rlse[2], rd[2];
+  uint32_t a1[C / 16][4], a2[C / 16][4];
+  const auto load_rows = [&]() {
+    const int64_t h = h0 + u.hh;
+    rt = row_tokens(u.w0, qe, u.active, gid, order, image_id, cell, st.c0);
+#pragma unroll
+    for (int r = 0; r < 2; ++r) {
+      rlse[r] = 0.0f;
+      rd[r] = 0.0f;
+      if (!KV && rt.ok[r]) {
+        rlse[r] = lse[rt.tok[r] * H + h] * kLog2e;
+        rd[r] = delta[rt.tok[r] * H + h];
+      }
+    }
+    load_a<scalar_t, C>(x1, rt, H, h, tig, a1);
+    load_a<scalar_t, C>(x2, rt, H, h, tig, a2);
+  };
+  load_rows();
+  if (warp == 0) store_window_ranges(bounds, lane, sBegin, sStart, &sRanges);
   __syncthreads();
   const int64_t n_cols = sStart[sRanges];
 
-  // Work units: (16-row tile, head) pairs (tile_units), one per warp per pass.
-  const int64_t n_units = tile_units(qb, qe, n_heads);
   for (int64_t u0 = 0; u0 < n_units; u0 += W) {
-    const TileUnit u = tile_unit(u0, warp, n_units, n_heads, qb);
+    if (u0 > 0) {
+      u = tile_unit(u0, warp, n_units, n_heads, qb);
+      load_rows();
+    }
     const bool active = u.active;  // warp-uniform
     const int hh = u.hh;
     const int64_t h = h0 + hh;
-    RowTokens rt = row_tokens(u.w0, qe, active, gid, order, image_id, cell, st.c0);
-    float rlse[2] = {0.0f, 0.0f}, rd[2] = {0.0f, 0.0f};
-    if (!KV) {
-#pragma unroll
-      for (int r = 0; r < 2; ++r) {
-        if (rt.ok[r]) {
-          rlse[r] = lse[rt.tok[r] * H + h] * kLog2e;
-          rd[r] = delta[rt.tok[r] * H + h];
-        }
-      }
-    }
-    uint32_t a1[C / 16][4], a2[C / 16][4];
-    load_a<scalar_t, C>(x1, rt, H, h, tig, a1);
-    load_a<scalar_t, C>(x2, rt, H, h, tig, a2);
     float acc1[NT][4], acc2[NT][4];
 #pragma unroll
     for (int nt = 0; nt < NT; ++nt) {

@@ -99,26 +99,39 @@ __global__ void __launch_bounds__(W * kWarpSize, tile_min_blocks(C, W))
     return;
   }
   const Strip st = strip_of(b, strip, strips_per_row, g);
+  const WindowRows w = strip_rows(st, g);
+  // Warp 0's lanes read the window's row bounds (lanes of the other warps read none), in the
+  // same round of loads as the strip's own range.
+  const LaneRanges bounds = window_bounds(w, offsets, warp == 0 ? lane : kWarpSize);
   const int64_t qb = offsets[st.c0];
   const int64_t qe = offsets[st.c0 + st.n];
   if (qb == qe) return;  // block-uniform: nothing to do for an empty strip
-
-  const WindowRows w = strip_rows(st, g);
   const int len1 = cell_window_len(g);
-  if (tid == 0) window_ranges(w, offsets, sBegin, sStart, &sRanges);
+
+  // Work units: (16-query tile, head) pairs (tile_units); every pass stages each chunk's keys
+  // once for the block's G heads. A unit's query tokens and A fragments are loaded by
+  // load_rows; the first pass's before the barrier below, so that they are in flight while
+  // warp 0 stores the ranges.
+  const int64_t n_units = tile_units(qb, qe, n_heads);
+  TileUnit u = tile_unit(0, warp, n_units, n_heads, qb);
+  RowTokens rt;
+  uint32_t qa[C / 16][4];
+  const auto load_rows = [&]() {
+    rt = row_tokens(u.w0, qe, u.active, gid, order, image_id, cell, st.c0);
+    load_a<scalar_t, C>(q, rt, H, h0 + u.hh, tig, qa);
+  };
+  load_rows();
+  if (warp == 0) store_window_ranges(bounds, lane, sBegin, sStart, &sRanges);
   __syncthreads();
   const int64_t n_keys = sStart[sRanges];
 
-  // Work units: (16-query tile, head) pairs (tile_units); every pass stages each chunk's keys
-  // once for the block's G heads.
-  const int64_t n_units = tile_units(qb, qe, n_heads);
   for (int64_t u0 = 0; u0 < n_units; u0 += W) {
-    const TileUnit u = tile_unit(u0, warp, n_units, n_heads, qb);
+    if (u0 > 0) {
+      u = tile_unit(u0, warp, n_units, n_heads, qb);
+      load_rows();
+    }
     const bool active = u.active;  // warp-uniform
     const int64_t h = h0 + u.hh;
-    RowTokens rt = row_tokens(u.w0, qe, active, gid, order, image_id, cell, st.c0);
-    uint32_t qa[C / 16][4];
-    load_a<scalar_t, C>(q, rt, H, h, tig, qa);
     float o[NT][4];
 #pragma unroll
     for (int nt = 0; nt < NT; ++nt) {
