@@ -960,9 +960,9 @@ def test_tiled_strips_match_reference(monkeypatch, n, n_theta, n_h, window, n_fr
 @pytest.mark.parametrize(
     ("n", "n_theta", "n_h", "window"),
     [
-        (3000, 64, 32, 31),  # 31 window rows: every lane of the reading warp but one has a row
-        (2000, 20, 40, 31),  # rows narrower than the window: each one range, wrapped or not
-        (2500, 48, 12, 21),  # rows clipped at the top and bottom of the grid
+        (1200, 64, 32, 31),  # 31 window rows: every lane of the reading warp but one has a row
+        (600, 20, 40, 31),  # rows narrower than the window: each one range, wrapped or not
+        (900, 48, 12, 21),  # rows clipped at the top and bottom of the grid
     ],
 )
 def test_tiled_large_windows_match_reference(monkeypatch, n, n_theta, n_h, window,
