@@ -191,7 +191,9 @@ __device__ __forceinline__ int64_t store_window_ranges(const LaneRanges& r, int 
                                                        int64_t* begin, int64_t* start, int* n) {
   int64_t len[2];
 #pragma unroll
-  for (int part = 0; part < 2; ++part) len[part] = r.e[part] > r.b[part] ? r.e[part] - r.b[part] : 0;
+  for (int part = 0; part < 2; ++part) {
+    len[part] = r.e[part] > r.b[part] ? r.e[part] - r.b[part] : 0;
+  }
   const int cnt = (len[0] > 0 ? 1 : 0) + (len[1] > 0 ? 1 : 0);
   int cnt_incl = cnt;              // inclusive scans over the lanes
   int64_t len_incl = len[0] + len[1];
