@@ -139,8 +139,10 @@ case $size in
         # every CUDA test in two pytest runs side by side (TEST_SHARDS), then 4x timing;
         # short: under 7 minutes (240 s of tests, 45 s of timing)
         if [ "$size" = all-tests-4x ]; then
+            # 360 s of tests: on an H200 (2026-12-22 13:20) one of two round-robin shards
+            # needed more than 330 s; the shards are now dealt by recorded durations
             limit=575
-            export T_BUILD=180 T_TEST=330 T_TIMING=110
+            export T_BUILD=180 T_TEST=360 T_TIMING=60
         else
             limit=400
             export T_BUILD=110 T_TEST=240 T_TIMING=45

@@ -7,8 +7,9 @@
 #   public API's time goes, scripts/profile_public.py on PUBLIC_CONFIG, default paper)
 #   TESTS  the test paths to run on the GPU (default: scripts/cuda_tests.sh's CUDA_TESTS)
 #   TESTS_FIRST  test ids run before TESTS, in a pytest run of their own (the pending ones)
-#   TEST_SHARDS  N > 1: TESTS' ids dealt round-robin to N pytest runs at once on the one GPU
-#                (logs tests_s0 .. tests_s<N-1>; default 1, one run)
+#   TEST_SHARDS  N > 1: TESTS' ids dealt to N pytest runs at once on the one GPU, balanced by
+#                the durations recorded in benchmarks/results (logs tests_s0 .. tests_s<N-1>;
+#                default 1, one run)
 #   BENCH_ARGS  extra arguments of benchmarks.report (e.g. --configs paper,4x)
 #   BENCH2_ARGS  arguments of a second report run after the first (into $OUT/run/report2)
 #   SAN_TOOLS  compute-sanitizer tools (default: memcheck racecheck)
@@ -47,6 +48,19 @@ if has build; then
 fi
 # One pytest run over the ids $3 with a time limit of $2 s into $LOG/$1.log and $LOG/$1.xml,
 # its last line into the summary and its failures on stdout.
+# Shard $2 of $1 of the test ids on stdin: balanced by the durations the committed JUnit XML
+# files record (scripts/deal_shards.py), else (no Python result) dealt round-robin.
+deal_ids() {
+    local n=$1 i=$2 ids out
+    ids=$(cat)
+    # shellcheck disable=SC2086
+    if out=$($PY scripts/deal_shards.py --shards "$n" --index "$i" \
+            benchmarks/results/*/tests*.xml <<< "$ids" 2> /dev/null) && [ -n "$out" ]; then
+        echo "$out"
+    else
+        awk -v n="$n" -v i="$i" 'NR % n == i' <<< "$ids"
+    fi
+}
 run_tests() {
     local name=$1 limit=$2 ids=$3 ptimeout=""
     $PY -c "import pytest_timeout" 2>/dev/null && ptimeout="--timeout=120"
@@ -77,13 +91,13 @@ if has test; then
         fi
         if [ -z "${ids:-}" ]; then
             run_tests tests "$left" "$rest"
-        else  # the ids dealt round-robin to $shards pytest runs side by side on the one GPU
+        else  # the ids dealt to $shards pytest runs side by side on the one GPU (deal_ids)
             threads=$(( $(nproc) / shards ))
             [ "$threads" -ge 1 ] || threads=1
             for i in $(seq 0 $(( shards - 1 ))); do
                 (export OMP_NUM_THREADS=$threads
                  run_tests "tests_s$i" "$left" \
-                     "$(awk -v n="$shards" -v i="$i" 'NR % n == i' <<< "$ids" | tr '\n' ' ')") &
+                     "$(deal_ids "$shards" "$i" <<< "$ids" | tr '\n' ' ')") &
             done
             wait
         fi
