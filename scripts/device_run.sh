@@ -46,14 +46,11 @@ if has build; then
         summary "build FAILED"; tail -40 "$LOG/build.log"
     fi
 fi
-# One pytest run over the ids $3 with a time limit of $2 s into $LOG/$1.log and $LOG/$1.xml,
-# its last line into the summary and its failures on stdout.
 # Shard $2 of $1 of the test ids on stdin: balanced by the durations the committed JUnit XML
 # files record (scripts/deal_shards.py), else (no Python result) dealt round-robin.
 deal_ids() {
     local n=$1 i=$2 ids out
     ids=$(cat)
-    # shellcheck disable=SC2086
     if out=$($PY scripts/deal_shards.py --shards "$n" --index "$i" \
             benchmarks/results/*/tests*.xml <<< "$ids" 2> /dev/null) && [ -n "$out" ]; then
         echo "$out"
@@ -61,6 +58,8 @@ deal_ids() {
         awk -v n="$n" -v i="$i" 'NR % n == i' <<< "$ids"
     fi
 }
+# One pytest run over the ids $3 with a time limit of $2 s into $LOG/$1.log and $LOG/$1.xml,
+# its last line into the summary and its failures on stdout.
 run_tests() {
     local name=$1 limit=$2 ids=$3 ptimeout=""
     $PY -c "import pytest_timeout" 2>/dev/null && ptimeout="--timeout=120"

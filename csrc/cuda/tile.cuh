@@ -185,10 +185,10 @@ __device__ __forceinline__ LaneRanges window_bounds(const WindowRows& w,
   return r;
 }
 
-// Every lane of the warp that called window_bounds; returns the window's key count
-// (start[*n]) on every lane.
-__device__ __forceinline__ int64_t store_window_ranges(const LaneRanges& r, int lane,
-                                                       int64_t* begin, int64_t* start, int* n) {
+// Every lane of the warp that called window_bounds (the callers read the key count,
+// start[*n], from shared memory after their barrier).
+__device__ __forceinline__ void store_window_ranges(const LaneRanges& r, int lane,
+                                                    int64_t* begin, int64_t* start, int* n) {
   int64_t len[2];
 #pragma unroll
   for (int part = 0; part < 2; ++part) {
@@ -219,7 +219,6 @@ __device__ __forceinline__ int64_t store_window_ranges(const LaneRanges& r, int 
   }
   if (lane == 0) start[0] = 0;
   if (lane == kWarpSize - 1) *n = cnt_incl;
-  return __shfl_sync(0xffffffffu, len_incl, kWarpSize - 1);
 }
 
 // A key of column x (strip coordinates: (u - a) mod n_theta) is in the window of a row of
