@@ -52,6 +52,18 @@ __device__ __forceinline__ uint32_t pack2(float lo, float hi, c10::Half*) {
   return *reinterpret_cast<const uint32_t*>(&p);
 }
 
+// lo * lo + hi * hi in float of two registers of two 16-bit values each (pack2's layout).
+__device__ __forceinline__ float dot2(uint32_t x, uint32_t y, c10::BFloat16*) {
+  const float2 a = __bfloat1622float2(*reinterpret_cast<const __nv_bfloat162*>(&x));
+  const float2 b = __bfloat1622float2(*reinterpret_cast<const __nv_bfloat162*>(&y));
+  return fmaf(a.y, b.y, a.x * b.x);
+}
+__device__ __forceinline__ float dot2(uint32_t x, uint32_t y, c10::Half*) {
+  const float2 a = __half22float2(*reinterpret_cast<const __half2*>(&x));
+  const float2 b = __half22float2(*reinterpret_cast<const __half2*>(&y));
+  return fmaf(a.y, b.y, a.x * b.x);
+}
+
 // Four 8x8 matrices of 16-bit elements from shared memory, one instruction (ldmatrix, sm_75+):
 // lanes 8j .. 8j + 7 give the 16-byte-aligned row addresses of matrix j, and r[j] receives
 // matrix j's elements (row gid, columns 2 tig, 2 tig + 1), or with Trans (row 2 tig and

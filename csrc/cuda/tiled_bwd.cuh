@@ -19,15 +19,18 @@ namespace cuda {
 namespace tile {
 
 // One pass of the tiled backward, prepared by attention_bwd_tiled: kv = false the dQ pass
-// (x1 = q, x2 = dO as rows, y1 = k, y2 = v as chunks, g1 = dq, g2 null), kv = true the dK/dV
-// pass (x1 = k, x2 = v, y1 = q, y2 = dO, g1 = dk, g2 = &dv); y1, y2 gathered in sorted space.
+// (x1 = q, x2 = dO as rows, y1 = k, y2 = v as chunks, g1 = dq, g2 null; o = out, from which
+// with dO it computes its rows' D and writes them into delta), kv = true the dK/dV pass
+// (x1 = k, x2 = v, y1 = q, y2 = dO, g1 = dk, g2 = &dv, o null; reads delta); y1, y2 gathered
+// in sorted space.
 struct BwdPassArgs {
   const at::Tensor& x1;
   const at::Tensor& x2;
   const at::Tensor& y1;
   const at::Tensor& y2;
   const at::Tensor& lse;
-  const at::Tensor& delta;
+  const at::Tensor* o;
+  at::Tensor& delta;
   const at::Tensor& cell;
   const at::Tensor& image_id;
   const at::Tensor& order;
@@ -67,7 +70,8 @@ template <typename scalar_t, int C, bool KV, int G, int W, bool PIPE>
 __global__ void __launch_bounds__(W * kWarpSize)
     attention_bwd_tiled_kernel(const scalar_t* __restrict__ x1, const scalar_t* __restrict__ x2,
                                const scalar_t* __restrict__ y1, const scalar_t* __restrict__ y2,
-                               const float* __restrict__ lse, const float* __restrict__ delta,
+                               const float* __restrict__ lse,
+                               const scalar_t* __restrict__ o, float* __restrict__ delta,
                                const int64_t* __restrict__ cell,
                                const int64_t* __restrict__ image_id,
                                const int64_t* __restrict__ order,
@@ -108,10 +112,15 @@ __global__ void __launch_bounds__(W * kWarpSize)
   const int gid = lane >> 2;
   const int tig = lane & 3;
 
-  if (b == n_strips) {  // tokens off the grid: zero gradients
+  if (b == n_strips) {  // tokens off the grid: zero gradients (and, dQ pass, D)
     for (int hh = 0; hh < n_heads; ++hh) {
       zero_off_grid<scalar_t, C, W * kWarpSize>(offsets, order, g.n_cells, T, H, h0 + hh, g1,
                                                g2, nullptr);
+      if (!KV) {
+        for (int64_t p = offsets[g.n_cells] + tid; p < T; p += W * kWarpSize) {
+          delta[order[p] * H + h0 + hh] = 0.0f;
+        }
+      }
     }
     return;
   }
@@ -139,14 +148,31 @@ __global__ void __launch_bounds__(W * kWarpSize)
 #pragma unroll
     for (int r = 0; r < 2; ++r) {
       rlse[r] = 0.0f;
-      rd[r] = 0.0f;
-      if (!KV && rt.ok[r]) {
-        rlse[r] = lse[rt.tok[r] * H + h] * kLog2e;
-        rd[r] = delta[rt.tok[r] * H + h];
-      }
+      if (!KV && rt.ok[r]) rlse[r] = lse[rt.tok[r] * H + h] * kLog2e;
     }
     load_a<scalar_t, C>(x1, rt, H, h, tig, a1);
     load_a<scalar_t, C>(x2, rt, H, h, tig, a2);
+    if (!KV) {
+      // D = rowsum(dO * O) of the unit's rows, from dO's A fragments (a2) and O's loaded the
+      // same way (change 21: no D launch before the passes). Each thread sums its C / 4
+      // channels of a row in a fixed order, then the row's four lanes (tig) are added by two
+      // butterflies: the same bits for every block layout. The dK/dV pass reads these.
+      uint32_t ao[C / 16][4];
+      load_a<scalar_t, C>(o, rt, H, h, tig, ao);
+      scalar_t* const tag = nullptr;  // selects the dot2 overload
+      rd[0] = rd[1] = 0.0f;
+#pragma unroll
+      for (int ks = 0; ks < C / 16; ++ks) {
+#pragma unroll
+        for (int j = 0; j < 4; ++j) rd[j & 1] += dot2(a2[ks][j], ao[ks][j], tag);
+      }
+#pragma unroll
+      for (int r = 0; r < 2; ++r) {
+        rd[r] += __shfl_xor_sync(0xffffffffu, rd[r], 1);
+        rd[r] += __shfl_xor_sync(0xffffffffu, rd[r], 2);
+        if (rt.ok[r] && tig == 0) delta[rt.tok[r] * H + h] = rd[r];
+      }
+    }
   };
   load_rows();
   if (warp == 0) store_window_ranges(bounds, lane, sBegin, sStart, &sRanges);
@@ -285,7 +311,8 @@ void launch_pass(const BwdPassArgs& a) {
   allow_dynamic_smem(kernel, smem, a.x1.get_device(), smem_opted);
   kernel<<<grid, W * kWarpSize, smem, at::cuda::getCurrentCUDAStream()>>>(
       a.x1.data_ptr<scalar_t>(), a.x2.data_ptr<scalar_t>(), a.y1.data_ptr<scalar_t>(),
-      a.y2.data_ptr<scalar_t>(), a.lse.data_ptr<float>(), a.delta.data_ptr<float>(),
+      a.y2.data_ptr<scalar_t>(), a.lse.data_ptr<float>(),
+      a.o != nullptr ? a.o->data_ptr<scalar_t>() : nullptr, a.delta.data_ptr<float>(),
       a.cell.data_ptr<int64_t>(), a.image_id.data_ptr<int64_t>(), a.order.data_ptr<int64_t>(),
       a.offsets.data_ptr<int64_t>(), T, H, a.g, a.layout.strip, a.layout.strips_per_row,
       a.layout.n_strips, a.sd, a.exclude_same_image, static_cast<float>(a.scale),

@@ -7,13 +7,14 @@
 //   lse (T, H) float32 as returned by the forward; the grid and window as for the forward.
 // Returns dq, dk, dv (T, H, C) q.dtype; 0 for invalid tokens and tokens without candidates.
 //
-// Two launches of one tile kernel after D = rowsum(dO * O) (attention_delta), each with one block
+// Two launches of one tile kernel, each with one block
 // of W warps per (strip of S cells, group of G heads; tile::tiled_layout for the backward: W = 4
 // unless forced, S and G by the tiled forward's rule for that W), each warp on one (16-row tile,
 // head) unit, walking the strip's window in chunks of 64 tokens staged in shared memory (tokens
 // once for the G heads), like the tiled forward (pairs masked by column and camera; a warp skips
 // chunks without a pair):
 //   dQ pass:     rows = the strip's tokens as queries, chunk = window tokens as keys (K, V):
+//                D_row = rowsum(dO * O) (written for the dK/dV pass, which runs after it),
 //                S = Q K^T, dP = dO V^T, P = exp(scale S - lse_row), dS = P (dP - D_row),
 //                dQ += dS K.
 //   dK/dV pass:  rows = the strip's tokens as KEYS, chunk = window tokens as queries (Q, dO):
@@ -54,7 +55,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> attention_bwd_tiled(
   const c10::cuda::CUDAGuard guard(q.device());
   const at::Tensor go = aligned_contiguous(grad_out), qc = aligned_contiguous(q),
                    kc = aligned_contiguous(k), vc = aligned_contiguous(v);
-  const at::Tensor oc = out.contiguous(), lc = lse.contiguous();
+  const at::Tensor oc = aligned_contiguous(out), lc = lse.contiguous();
   const at::Tensor cells = cell.contiguous(), img = image_id.contiguous(),
                    ord = order.contiguous(), offs = offsets.contiguous();
   const auto opts = q.options().memory_format(at::MemoryFormat::Contiguous);
@@ -62,7 +63,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> attention_bwd_tiled(
   at::Tensor dk = at::empty(q.sizes(), opts);
   at::Tensor dv = at::empty(q.sizes(), opts);
   if (q.numel() == 0) return {dq, dk, dv};
-  const at::Tensor delta = attention_delta(go, oc);
+  // D, written by the dQ pass for every token (0 off the grid), read by the dK/dV pass.
+  at::Tensor delta = at::empty({q.size(0), q.size(1)}, lc.options());
   // Sorted space: the chunk side of each pass gathered into bucket order, K and V for the dQ
   // pass, then Q and dO (into the same buffers; the stream orders the reuse) with lse and D
   // for the dK/dV pass.
@@ -87,14 +89,14 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> attention_bwd_tiled(
     sorted_gather(kc, vc, ord, img, cells, g.n_theta, none, none, ys1, ys2, img_s, col_s, none,
                   none);
   }
-  pass(BwdPassArgs{qc, go, sorted ? ys1 : kc, sorted ? ys2 : vc, lc, delta, cells, img, ord,
-                   offs, g, layout, sd_q, exclude_same_image, scale, dq, nullptr, false});
+  pass(BwdPassArgs{qc, go, sorted ? ys1 : kc, sorted ? ys2 : vc, lc, &oc, delta, cells, img,
+                   ord, offs, g, layout, sd_q, exclude_same_image, scale, dq, nullptr, false});
   if (sorted) {
     sorted_gather(qc, go, ord, img, cells, g.n_theta, lc, delta, ys1, ys2, none, none, lse_s,
                   delta_s);
   }
-  pass(BwdPassArgs{kc, vc, sorted ? ys1 : qc, sorted ? ys2 : go, lc, delta, cells, img, ord,
-                   offs, g, layout, sd_kv, exclude_same_image, scale, dk, &dv, true});
+  pass(BwdPassArgs{kc, vc, sorted ? ys1 : qc, sorted ? ys2 : go, lc, nullptr, delta, cells, img,
+                   ord, offs, g, layout, sd_kv, exclude_same_image, scale, dk, &dv, true});
   return {dq, dk, dv};
 }
 
