@@ -52,7 +52,8 @@ __device__ __forceinline__ uint32_t pack2(float lo, float hi, c10::Half*) {
   return *reinterpret_cast<const uint32_t*>(&p);
 }
 
-// lo * lo + hi * hi in float of two registers of two 16-bit values each (pack2's layout).
+// x.lo * y.lo + x.hi * y.hi in float, for two registers of two 16-bit values each (pack2's
+// layout).
 __device__ __forceinline__ float dot2(uint32_t x, uint32_t y, c10::BFloat16*) {
   const float2 a = __bfloat1622float2(*reinterpret_cast<const __nv_bfloat162*>(&x));
   const float2 b = __bfloat1622float2(*reinterpret_cast<const __nv_bfloat162*>(&y));

@@ -7,12 +7,11 @@
 //   lse (T, H) float32 as returned by the forward; the grid and window as for the forward.
 // Returns dq, dk, dv (T, H, C) q.dtype; 0 for invalid tokens and tokens without candidates.
 //
-// Two launches of one tile kernel, each with one block
-// of W warps per (strip of S cells, group of G heads; tile::tiled_layout for the backward: W = 4
-// unless forced, S and G by the tiled forward's rule for that W), each warp on one (16-row tile,
-// head) unit, walking the strip's window in chunks of 64 tokens staged in shared memory (tokens
-// once for the G heads), like the tiled forward (pairs masked by column and camera; a warp skips
-// chunks without a pair):
+// Two launches of one tile kernel, each with one block of W warps per (strip of S cells, group
+// of G heads; tile::tiled_layout for the backward: W = 4 unless forced, S and G by the tiled
+// forward's rule for that W), each warp on one (16-row tile, head) unit, walking the strip's
+// window in chunks of 64 tokens staged in shared memory (tokens once for the G heads), like the
+// tiled forward (pairs masked by column and camera; a warp skips chunks without a pair):
 //   dQ pass:     rows = the strip's tokens as queries, chunk = window tokens as keys (K, V):
 //                D_row = rowsum(dO * O) (written for the dK/dV pass, which runs after it),
 //                S = Q K^T, dP = dO V^T, P = exp(scale S - lse_row), dS = P (dP - D_row),
