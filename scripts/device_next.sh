@@ -5,9 +5,9 @@
 #   bash scripts/device_next.sh short    # ~4.5 min: the CUDA tests, pending first, for 140 s
 #   bash scripts/device_next.sh tiny     # ~3 min: the CUDA tests, pending first, for 60 s
 #   bash scripts/device_next.sh report   # ~10 min: the benchmark report on paper and 4x
-#   bash scripts/device_next.sh goals    # ~4 min: the report's goal rows only (ours, dense SDPA
+#   bash scripts/device_next.sh goals    # ~5.5 min: the report's goal rows only (ours, dense SDPA
 #                                        #   as PyTorch picks it, exact Flex) on paper and 4x
-#   bash scripts/device_next.sh goals-1M # ~6 min: 4x kernel timing, the goal rows, then ours
+#   bash scripts/device_next.sh goals-1M # ~7 min: 4x kernel timing, the goal rows, then ours
 #                                        #   at 1M (the forward against its floors)
 #   bash scripts/device_next.sh warps    # ~6 min: 4x/1M timing with the eight-warp tiled
 #                                        #   variants, then the CUDA tests (pending first) for 120 s
@@ -35,12 +35,14 @@
 # Pick the size from `status`'s budget_left_s: full, all-tests or all-tests-4x (timeout_s 600) from
 # 800 s, medium (timeout_s 450) from 620 s, warps (timeout_s 400) from 560 s, all-tests-short
 # (timeout_s 420) from 540 s, short (timeout_s 300) from 460 s, verify (timeout_s 340) from 450 s,
-# goals-1M (timeout_s 450) from 560 s, warps-short or profile-4x (timeout_s 320) from 440 s, goals
-# (timeout_s 260) from 400 s, tiled-tiny (timeout_s 240) from 380 s, tiled-verify (timeout_s 540)
+# goals-1M (timeout_s 490) from 600 s, warps-short or profile-4x (timeout_s 320) from 440 s, goals
+# (timeout_s 365) from 500 s, tiled-tiny (timeout_s 240) from 380 s, tiled-verify (timeout_s 540)
 # from 620 s, tiny (timeout_s 230) or warps-tiny (timeout_s 170) from 360 s; below 360 s make no
 # call (refused as too little time and still charged: at 359 s left, 2026-12-22, a refusal cost 180
 # s). A failed start costs about 180 s (H100, then H200), so one failing from under 540 s ends the
 # session's device time. benchmarks/notes_cuda.md records each call and its cost.
+# Builds take 112-162 s now (16 jobs, 2026-12-22/23): the sizes whose T_BUILD is below 160 s
+# (all but all-tests-4x, goals, goals-1M and tiled-verify) may stop in the build; raise it there.
 # PATCHES (space-separated patch files under scripts/patches/, the ones waiting for a GPU) are
 # applied to this copy of the tree first (scripts/apply_patches.sh), so the build, the test
 # ids and the pending list are the patched tree's (on the device its copy; locally, yours).
@@ -107,17 +109,19 @@ case $size in
         ;;
     goals|goals-1M)
         # dense: PyTorch's own SDPA choice only (faster than flash-pinned at C = 48; with both,
-        # the 100 s budget ran out before the 4x auto row on an H200, 2026-12-21 21:55)
-        export T_BENCH=135
-        export BENCH_ARGS="--configs paper,4x --methods ours[cuda],sdpa_dense_auto,flex_exact --budget-s 110"
+        # the 100 s budget ran out before the 4x auto row on an H200, 2026-12-21 21:55).
+        # Budget 150 s: exact Flex's first compile (its paper grid row) took 64 s on an H100
+        # host on 2026-12-22 and 107 s on another on 2026-12-23, where 110 s then left no 4x row.
+        export T_BENCH=175
+        export BENCH_ARGS="--configs paper,4x --methods ours[cuda],sdpa_dense_auto,flex_exact --budget-s 150"
         if [ "$size" = goals ]; then
-            limit=240
-            export T_BUILD=105
+            limit=345
+            export T_BUILD=170  # builds took 112-162 s on 2026-12-22/23 (105 s no longer does)
             direct="build bench"
         else
             # and the 1M rows of ours (the forward against its floors) in a second report,
             # and the 4x kernels' timing (cuda_timing.py, with dense SDPA) before both
-            limit=430
+            limit=470
             export T_BUILD=200 T_TIMING=60 CUDA_TIMING_CONFIGS=4x
             export CUDA_TIMING_VARIANTS=${TIMING_VARIANTS:-tiled_plain}
             export T_BENCH2=90 BENCH2_ARGS="--configs 1M --methods ours[cuda] --budget-s 60"
