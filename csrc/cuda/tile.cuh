@@ -277,12 +277,13 @@ constexpr int kHeadStride = static_cast<int>(head_stride(C));
 
 // The block past the last strip (blockIdx.x == n_strips) zeroes, for head h, the rows
 // (s * H + h) * C of a (and of b when not null) of the tokens sorted past offsets[n_cells],
-// and sets lse[s * H + h] = -inf when lse is not null.
+// and sets f[s * H + h] = f_value when f is not null (the forward's lse = -inf, the dQ pass's
+// D = 0).
 template <typename scalar_t, int C, int kThreads>
 __device__ __forceinline__ void zero_off_grid(const int64_t* __restrict__ offsets,
                                               const int64_t* __restrict__ order, int64_t n_cells,
                                               int64_t T, int64_t H, int64_t h, scalar_t* a,
-                                              scalar_t* b, float* lse) {
+                                              scalar_t* b, float* f, float f_value) {
   for (int64_t p = offsets[n_cells] + threadIdx.x; p < T; p += kThreads) {
     const int64_t s = order[p];
     const int64_t row = (s * H + h) * C;
@@ -291,7 +292,7 @@ __device__ __forceinline__ void zero_off_grid(const int64_t* __restrict__ offset
       a[row + i] = static_cast<scalar_t>(0.0f);
       if (b != nullptr) b[row + i] = static_cast<scalar_t>(0.0f);
     }
-    if (lse != nullptr) lse[s * H + h] = -std::numeric_limits<float>::infinity();
+    if (f != nullptr) f[s * H + h] = f_value;
   }
 }
 

@@ -115,12 +115,7 @@ __global__ void __launch_bounds__(W * kWarpSize)
   if (b == n_strips) {  // tokens off the grid: zero gradients (and, dQ pass, D)
     for (int hh = 0; hh < n_heads; ++hh) {
       zero_off_grid<scalar_t, C, W * kWarpSize>(offsets, order, g.n_cells, T, H, h0 + hh, g1,
-                                               g2, nullptr);
-      if (!KV) {
-        for (int64_t p = offsets[g.n_cells] + tid; p < T; p += W * kWarpSize) {
-          delta[order[p] * H + h0 + hh] = 0.0f;
-        }
-      }
+                                               g2, KV ? nullptr : delta, 0.0f);
     }
     return;
   }
@@ -159,12 +154,13 @@ __global__ void __launch_bounds__(W * kWarpSize)
       // butterflies: the same bits for every block layout. The dK/dV pass reads these.
       uint32_t ao[C / 16][4];
       load_a<scalar_t, C>(o, rt, H, h, tig, ao);
-      scalar_t* const tag = nullptr;  // selects the dot2 overload
       rd[0] = rd[1] = 0.0f;
 #pragma unroll
       for (int ks = 0; ks < C / 16; ++ks) {
 #pragma unroll
-        for (int j = 0; j < 4; ++j) rd[j & 1] += dot2(a2[ks][j], ao[ks][j], tag);
+        for (int j = 0; j < 4; ++j) {
+          rd[j & 1] += dot2(a2[ks][j], ao[ks][j], static_cast<scalar_t*>(nullptr));
+        }
       }
 #pragma unroll
       for (int r = 0; r < 2; ++r) {

@@ -94,7 +94,7 @@ __global__ void __launch_bounds__(W * kWarpSize, tile_min_blocks(C, W))
   if (b == n_strips) {  // tokens off the grid: out = 0, lse = -inf
     for (int hh = 0; hh < n_heads; ++hh) {
       zero_off_grid<scalar_t, C, W * kWarpSize>(offsets, order, g.n_cells, T, H, h0 + hh, out,
-                                               nullptr, lse);
+                                               nullptr, lse, kNegInf);
     }
     return;
   }
