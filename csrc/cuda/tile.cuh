@@ -454,44 +454,64 @@ __device__ __forceinline__ int64_t stage_chunk_token_sorted(int tid, int64_t k0,
   return p;
 }
 
-// The whole block, sorted space: stage_chunk_rows from the gathered ys1, ys2 at the sorted
-// positions of window keys k0 .. k0 + 63, each thread finding its keys' positions itself
-// (no staged token needed first).
+// The whole block, the plain (unpipelined) staging: the rows of window keys k0 .. k0 + 63
+// into sY1 and sY2 as stage_chunk_rows lays them out, without a staged token: each thread
+// finds its key's sorted position p itself (one window_position a thread), reads the key's
+// token order[p] (in sorted space, order == nullptr: ys1, ys2 are gathered, row p) and issues
+// its 16-byte vectors through cp.async (zeros past the window); the caller commits the group
+// and waits before its barrier. So the rows need no barrier after the chunk's tokens are
+// staged, and their loads wait on one dependent load (order) instead of the token stager's
+// two (order, then cell and camera) and a barrier. Key of a thread: lane % KPW of its warp's
+// KPW = 64 / W keys; its TPK = 32 / KPW lanes of that key take vectors sub, sub + TPK, ...
+// (sub = lane / KPW), so a phase of 8 lanes stores 8 keys' vector (row stride kLd<C>:
+// distinct banks) and the TPK lanes of a key read TPK adjacent vectors of its row.
 template <typename scalar_t, int C, int G, int kThreads>
-__device__ __forceinline__ void stage_chunk_rows_sorted(int64_t k0, int64_t n_keys,
+__device__ __forceinline__ void stage_chunk_rows_direct(int64_t k0, int64_t n_keys,
                                                         const int64_t* begin,
                                                         const int64_t* start,
-                                                        const scalar_t* __restrict__ ys1,
-                                                        const scalar_t* __restrict__ ys2,
+                                                        const int64_t* __restrict__ order,
+                                                        const scalar_t* __restrict__ y1,
+                                                        const scalar_t* __restrict__ y2,
                                                         int64_t H, int64_t h0, int n_heads,
                                                         scalar_t* sY1, scalar_t* sY2) {
-  constexpr int VPR = C / 8;
-  constexpr int VPK = G * VPR;
-  for (int i = threadIdx.x; i < kKeyChunk * VPK; i += kThreads) {
-    const int key = i / VPK;
-    const int hh = (i % VPK) / VPR;
+  static_assert(kThreads % kWarpSize == 0 && kKeyChunk % (kThreads / kWarpSize) == 0 &&
+                    kKeyChunk * kWarpSize % kThreads == 0,
+                "a whole number of keys per warp and of lanes per key");
+  constexpr int VPR = C / 8;     // 16-byte vectors per row
+  constexpr int VPK = G * VPR;   // per key
+  constexpr int KPW = kKeyChunk * kWarpSize / kThreads;  // keys per warp
+  constexpr int TPK = kWarpSize / KPW;                    // lanes per key
+  const int lane = threadIdx.x % kWarpSize;
+  const int key = threadIdx.x / kWarpSize * KPW + lane % KPW;
+  const int sub = lane / KPW;
+  const int64_t idx = k0 + key;
+  const bool in_window = idx < n_keys;
+  int64_t s = 0;
+  if (in_window) {
+    const int64_t p = window_position(idx, begin, start);
+    s = order != nullptr ? order[p] : p;
+  }
+#pragma unroll
+  for (int j = 0; j < (VPK + TPK - 1) / TPK; ++j) {
+    const int i = sub + j * TPK;  // this lane's j-th vector of the key's VPK
+    if (i >= VPK) break;
+    const int hh = i / VPR;
     const int vec = i % VPR;
-    const int64_t idx = k0 + key;
-    uint4 u1 = make_uint4(0u, 0u, 0u, 0u), u2 = make_uint4(0u, 0u, 0u, 0u);
-    if (idx < n_keys && hh < n_heads) {
-      const int64_t p = window_position(idx, begin, start);
-      const int64_t base = (p * H + h0 + hh) * C + vec * 8;
-      u1 = *reinterpret_cast<const uint4*>(ys1 + base);
-      u2 = *reinterpret_cast<const uint4*>(ys2 + base);
-    }
+    const bool ok = in_window && hh < n_heads;
+    const int64_t base = ok ? (s * H + h0 + hh) * C + vec * 8 : 0;
     const int dst = hh * kHeadStride<C> + key * kLd<C> + vec * 8;
-    *reinterpret_cast<uint4*>(sY1 + dst) = u1;
-    *reinterpret_cast<uint4*>(sY2 + dst) = u2;
+    cp_async_16(sY1 + dst, y1 + base, ok);
+    cp_async_16(sY2 + dst, y2 + base, ok);
   }
 }
 
 // The whole block: for heads h0 .. h0 + n_heads - 1 (n_heads <= G), rows (s * H + h) * C of y1
 // and y2 of the chunk's tokens sTok into sY1 and sY2, head-major (G tiles kHeadStride<C>
 // apart, each [kKeyChunk][kLd<C>]), as 16-byte vectors; zeros past the window. One key's
-// heads are adjacent in memory, so a key's G * C elements load as one contiguous run. Async:
-// through cp.async (the same rows and zeros into the same places), issued without waiting:
-// the caller commits the group and waits before its barrier.
-template <typename scalar_t, int C, int G, int kThreads, bool Async = false>
+// heads are adjacent in memory, so a key's G * C elements load as one contiguous run. Through
+// cp.async, issued without waiting (the pipelined staging): the caller commits the group and
+// waits before its barrier.
+template <typename scalar_t, int C, int G, int kThreads>
 __device__ __forceinline__ void stage_chunk_rows(const int64_t* sTok,
                                                  const scalar_t* __restrict__ y1,
                                                  const scalar_t* __restrict__ y2, int64_t H,
@@ -506,20 +526,9 @@ __device__ __forceinline__ void stage_chunk_rows(const int64_t* sTok,
     const int64_t s = sTok[key];
     const bool ok = s >= 0 && hh < n_heads;
     const int dst = hh * kHeadStride<C> + key * kLd<C> + vec * 8;
-    if constexpr (Async) {
-      const int64_t base = ok ? (s * H + h0 + hh) * C + vec * 8 : 0;
-      cp_async_16(sY1 + dst, y1 + base, ok);
-      cp_async_16(sY2 + dst, y2 + base, ok);
-    } else {
-      uint4 u1 = make_uint4(0u, 0u, 0u, 0u), u2 = make_uint4(0u, 0u, 0u, 0u);
-      if (ok) {
-        const int64_t base = (s * H + h0 + hh) * C + vec * 8;
-        u1 = *reinterpret_cast<const uint4*>(y1 + base);
-        u2 = *reinterpret_cast<const uint4*>(y2 + base);
-      }
-      *reinterpret_cast<uint4*>(sY1 + dst) = u1;
-      *reinterpret_cast<uint4*>(sY2 + dst) = u2;
-    }
+    const int64_t base = ok ? (s * H + h0 + hh) * C + vec * 8 : 0;
+    cp_async_16(sY1 + dst, y1 + base, ok);
+    cp_async_16(sY2 + dst, y2 + base, ok);
   }
 }
 

@@ -262,7 +262,7 @@ __global__ void __launch_bounds__(W * kWarpSize)
             if (tid < kKeyChunk) stage_tokens(c * kKeyChunk, nb);
           },
           [&](int nb, int buf) {
-            stage_chunk_rows<scalar_t, C, G, W * kWarpSize, true>(
+            stage_chunk_rows<scalar_t, C, G, W * kWarpSize>(
                 sTok[nb], y1, y2, H, h0, n_heads, sY1 + buf * G * kHeadTile,
                 sY2 + buf * G * kHeadTile);
             cp_async_commit();
@@ -273,17 +273,13 @@ __global__ void __launch_bounds__(W * kWarpSize)
     } else {
       for (int64_t k0 = 0; k0 < n_cols; k0 += kKeyChunk) {
         __syncthreads();
-        const bool sorted = sd.img != nullptr;  // block-uniform
+        // as the forward: the rows through their own positions, then the tokens, one barrier
+        stage_chunk_rows_direct<scalar_t, C, G, W * kWarpSize>(
+            k0, n_cols, sBegin, sStart, sd.img != nullptr ? nullptr : order, y1, y2, H, h0,
+            n_heads, sY1, sY2);
+        cp_async_commit();
         if (tid < kKeyChunk) stage_tokens(k0, 0);
-        if (sorted) {  // y1, y2 gathered: the rows need no staged token
-          stage_chunk_rows_sorted<scalar_t, C, G, W * kWarpSize>(k0, n_cols, sBegin, sStart,
-                                                                 y1, y2, H, h0, n_heads, sY1,
-                                                                 sY2);
-        } else {
-          __syncthreads();
-          stage_chunk_rows<scalar_t, C, G, W * kWarpSize>(sTok[0], y1, y2, H, h0, n_heads,
-                                                          sY1, sY2);
-        }
+        cp_async_wait<0>();
         __syncthreads();
         consume(rows1(0), rows2(0), sCol[0], sImg[0], sLse[0], sD[0]);
       }

@@ -206,7 +206,7 @@ __global__ void __launch_bounds__(W * kWarpSize, tile_min_blocks(C, W))
             }
           },
           [&](int nb, int buf) {
-            stage_chunk_rows<scalar_t, C, G, W * kWarpSize, true>(
+            stage_chunk_rows<scalar_t, C, G, W * kWarpSize>(
                 sTok[nb], k, v, H, h0, n_heads, sK + buf * G * kHeadTile,
                 sV + buf * G * kHeadTile);
             cp_async_commit();
@@ -215,22 +215,22 @@ __global__ void __launch_bounds__(W * kWarpSize, tile_min_blocks(C, W))
     } else {
       for (int64_t k0 = 0; k0 < n_keys; k0 += kKeyChunk) {
         __syncthreads();  // the previous chunk is consumed
-        if (sd.img != nullptr) {  // sorted space (k, v gathered): tokens and rows at once
-          if (tid < kKeyChunk) {
+        // the rows first (cp.async, each thread through its key's own position), then the
+        // chunk tokens' columns and cameras while they are in flight; one barrier for both
+        const bool sorted = sd.img != nullptr;  // sorted space: k, v gathered
+        stage_chunk_rows_direct<scalar_t, C, G, W * kWarpSize>(
+            k0, n_keys, sBegin, sStart, sorted ? nullptr : order, k, v, H, h0, n_heads, sK, sV);
+        cp_async_commit();
+        if (tid < kKeyChunk) {
+          if (sorted) {
             stage_chunk_token_sorted(tid, k0, n_keys, sd, sBegin, sStart, w.a, g.n_theta,
                                      sTok[0], sImg[0], sCol[0]);
-          }
-          stage_chunk_rows_sorted<scalar_t, C, G, W * kWarpSize>(k0, n_keys, sBegin, sStart,
-                                                                 k, v, H, h0, n_heads, sK, sV);
-        } else {
-          if (tid < kKeyChunk) {
+          } else {
             stage_chunk_token(tid, k0, n_keys, order, image_id, cell, sBegin, sStart, w.a,
                               g.n_theta, sTok[0], sImg[0], sCol[0]);
           }
-          __syncthreads();
-          stage_chunk_rows<scalar_t, C, G, W * kWarpSize>(sTok[0], k, v, H, h0, n_heads, sK,
-                                                          sV);
         }
+        cp_async_wait<0>();
         __syncthreads();
         consume(rows_k(0), rows_v(0), sCol[0], sImg[0]);
       }
