@@ -810,16 +810,20 @@ inline int forced_tiled_warps() {
 
 // Whether a tiled kernel (the forward, or both backward passes) pipelines its staging: chunk
 // c + 1's rows load through cp.async into a second buffer while chunk c's products run, and
-// chunk c + 2's tokens are staged after them, so a chunk costs two barriers instead of three
-// and its gathers overlap the tensor-core work (ncu at 4x, H200: a third of the forward's
-// stall cycles were barriers and as many global loads). The same chunks in the same order:
+// chunk c + 2's tokens are staged after them, so a chunk's gathers overlap the tensor-core work
+// (ncu at 4x, H200: a third of the forward's stall cycles were barriers and as many global
+// loads). The plain staging also costs two barriers a chunk (three before change 22, which
+// stages its rows through stage_chunk_rows_direct). The same chunks in the same order:
 // results are bit-identical. By default on for the backward passes and for the forward where
 // its strips are one cell (S = 1, windows of many chunks), never in sorted space; measured on
 // an H200 (bf16, H = 8, C = 48, benchmarks/results/timing_cuda_nvidia-h200_2026-12-21_2316_
 // pipe.json, pipelined against plain): 1M backward 89.2 against 116.7 ms, 1M forward (S = 1)
 // 33.2 against 34.8 ms, 4x backward 2.72 against 2.73 ms, and the 4x forward (S = 8, one or
 // two chunks per window, G = 2 for the two buffers instead of 4) 0.97 against 0.89 ms, so
-// there it stays off. CROSSDEPTH_OPS_CUDA_TILED_PIPE=1 or 0 forces it on or off (read on
+// there it stays off. With change 22 (H200, 2026-12-23, benchmarks/results/device_nvidia-
+// h200_2026-12-23_1552_ab-direct_rows): 4x forward plain 0.770-0.772 against pipelined
+// 0.880-0.883 ms, 4x backward plain 2.29-2.33 against pipelined 1.92-2.00 ms, so the defaults
+// stand. CROSSDEPTH_OPS_CUDA_TILED_PIPE=1 or 0 forces it on or off (read on
 // every call; sorted space stays unpipelined).
 inline bool tiled_sorted();
 inline bool tiled_pipelined(TiledKernel kernel, int strip) {
