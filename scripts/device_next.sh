@@ -2,6 +2,8 @@
 # The next device call, sized to the device time left (run inside the device tool's command):
 #   bash scripts/device_next.sh full     # ~10 min: every CUDA test (pending first), timing
 #   bash scripts/device_next.sh medium   # ~7 min: every CUDA test (pending first), 4x/1M timing
+#   bash scripts/device_next.sh pending  # ~5.5 min: build (175 s), the CUDA tests, pending first,
+#                                        #   for 140 s with memcheck and racecheck beside them
 #   bash scripts/device_next.sh short    # ~4.5 min: the CUDA tests, pending first, for 140 s
 #   bash scripts/device_next.sh tiny     # ~3 min: the CUDA tests, pending first, for 60 s
 #   bash scripts/device_next.sh report   # ~10 min: the benchmark report on paper and 4x
@@ -34,15 +36,17 @@
 # through scripts/device_call.sh ($OUT/all.tar.gz, summaries).
 # Pick the size from `status`'s budget_left_s: full, all-tests or all-tests-4x (timeout_s 600) from
 # 800 s, medium (timeout_s 450) from 620 s, warps (timeout_s 400) from 560 s, all-tests-short
-# (timeout_s 420) from 540 s, short (timeout_s 300) from 460 s, verify (timeout_s 340) from 450 s,
-# goals-1M (timeout_s 490) from 600 s, warps-short or profile-4x (timeout_s 320) from 440 s, goals
-# (timeout_s 365) from 500 s, tiled-tiny (timeout_s 240) from 380 s, tiled-verify (timeout_s 540)
-# from 620 s, tiny (timeout_s 230) or warps-tiny (timeout_s 170) from 360 s; below 360 s make no
+# (timeout_s 420) from 540 s, pending (timeout_s 350) from 500 s, short (timeout_s 300) from 460 s,
+# verify (timeout_s 340) from 450 s, goals-1M (timeout_s 490) from 600 s, warps-short or
+# profile-4x (timeout_s 320) from 440 s, goals (timeout_s 365) from 500 s, tiled-tiny (timeout_s
+# 240) from 380 s, tiled-verify (timeout_s 540) from 620 s, tiny (timeout_s 230) or warps-tiny
+# (timeout_s 170) from 360 s; below 360 s make no
 # call (refused as too little time and still charged: at 359 s left, 2026-12-22, a refusal cost 180
 # s). A failed start costs about 180 s (H100, then H200), so one failing from under 540 s ends the
 # session's device time. benchmarks/notes_cuda.md records each call and its cost.
 # Builds take 112-162 s now (16 jobs, 2026-12-22/23): the sizes whose T_BUILD is below 160 s
-# (all but all-tests-4x, goals, goals-1M and tiled-verify) may stop in the build; raise it there.
+# (all but all-tests-4x, goals, goals-1M, pending and tiled-verify) may stop in the build; raise
+# it there.
 # PATCHES (space-separated patch files under scripts/patches/, the ones waiting for a GPU) are
 # applied to this copy of the tree first (scripts/apply_patches.sh), so the build, the test
 # ids and the pending list are the patched tree's (on the device its copy; locally, yours).
@@ -93,6 +97,13 @@ case $size in
         export T_BUILD=110 T_TEST=130 T_SANITIZE=40 SAN_TOOLS=memcheck T_TIMING=70
         export CUDA_TIMING_CONFIGS=4x,1M CUDA_TIMING_VARIANTS=tiled_w4,tiled_w8
         after=timing
+        ;;
+    pending)
+        # the pending ids first (scripts/gpu_tests_pending.txt: 24 ids, about 56 s on an H200
+        # by their recorded durations, 2026-12-23), then the other CUDA tests, with memcheck
+        # and racecheck beside them; builds took 121-162 s on 2026-12-22/23
+        limit=330
+        export T_BUILD=175 T_TEST=140 T_SANITIZE=70
         ;;
     short)
         limit=260
@@ -172,7 +183,7 @@ case $size in
         skip_ids='\[4x-'
         ;;
     *)
-        echo "usage: device_next.sh full|medium|warps|warps-short|warps-tiny|verify|short|tiny|report|goals|goals-1M|all-tests|all-tests-4x|all-tests-short|tiled-tiny|tiled-verify|profile-4x"; exit 2 ;;
+        echo "usage: device_next.sh full|medium|warps|warps-short|warps-tiny|verify|pending|short|tiny|report|goals|goals-1M|all-tests|all-tests-4x|all-tests-short|tiled-tiny|tiled-verify|profile-4x"; exit 2 ;;
 esac
 # shellcheck disable=SC2086
 bash scripts/apply_patches.sh ${PATCHES:-} || exit 1
