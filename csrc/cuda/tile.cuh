@@ -454,6 +454,35 @@ __device__ __forceinline__ int64_t stage_chunk_token_sorted(int tid, int64_t k0,
   return p;
 }
 
+// stage_chunk_token_sorted in sorted space (sd.img set), else stage_chunk_token: the plain
+// staging's token stager for both spaces; returns the token (token space) or the position.
+__device__ __forceinline__ int64_t stage_chunk_token_any(
+    int tid, int64_t k0, int64_t n_keys, const SortedSide& sd, const int64_t* __restrict__ order,
+    const int64_t* __restrict__ image_id, const int64_t* __restrict__ cell, const int64_t* begin,
+    const int64_t* start, int64_t a, int64_t n_theta, int64_t* sTok, int64_t* sImg, int* sCol) {
+  return sd.img != nullptr
+             ? stage_chunk_token_sorted(tid, k0, n_keys, sd, begin, start, a, n_theta, sTok,
+                                        sImg, sCol)
+             : stage_chunk_token(tid, k0, n_keys, order, image_id, cell, begin, start, a,
+                                 n_theta, sTok, sImg, sCol);
+}
+
+// Vector vec (16 bytes) of head h0 + hh of row s (a token, or in sorted space a sorted
+// position) of y1 and y2 into key `key`'s place in the staged tiles sY1, sY2 (head-major,
+// stage_chunk_rows' layout), through cp.async; zeros where not ok (nothing read). The copy of
+// both row stagers.
+template <typename scalar_t, int C>
+__device__ __forceinline__ void cp_async_row_vector(const scalar_t* __restrict__ y1,
+                                                    const scalar_t* __restrict__ y2, int64_t s,
+                                                    int64_t H, int64_t h0, int hh, int vec,
+                                                    int key, bool ok, scalar_t* sY1,
+                                                    scalar_t* sY2) {
+  const int64_t base = ok ? (s * H + h0 + hh) * C + vec * 8 : 0;
+  const int dst = hh * kHeadStride<C> + key * kLd<C> + vec * 8;
+  cp_async_16(sY1 + dst, y1 + base, ok);
+  cp_async_16(sY2 + dst, y2 + base, ok);
+}
+
 // The whole block, the plain (unpipelined) staging: the rows of window keys k0 .. k0 + 63
 // into sY1 and sY2 as stage_chunk_rows lays them out, without a staged token: each thread
 // finds its key's sorted position p itself (one window_position a thread), reads the key's
@@ -497,11 +526,8 @@ __device__ __forceinline__ void stage_chunk_rows_direct(int64_t k0, int64_t n_ke
     if (i >= VPK) break;
     const int hh = i / VPR;
     const int vec = i % VPR;
-    const bool ok = in_window && hh < n_heads;
-    const int64_t base = ok ? (s * H + h0 + hh) * C + vec * 8 : 0;
-    const int dst = hh * kHeadStride<C> + key * kLd<C> + vec * 8;
-    cp_async_16(sY1 + dst, y1 + base, ok);
-    cp_async_16(sY2 + dst, y2 + base, ok);
+    cp_async_row_vector<scalar_t, C>(y1, y2, s, H, h0, hh, vec, key, in_window && hh < n_heads,
+                                     sY1, sY2);
   }
 }
 
@@ -524,11 +550,8 @@ __device__ __forceinline__ void stage_chunk_rows(const int64_t* sTok,
     const int hh = (i % VPK) / VPR;
     const int vec = i % VPR;
     const int64_t s = sTok[key];
-    const bool ok = s >= 0 && hh < n_heads;
-    const int dst = hh * kHeadStride<C> + key * kLd<C> + vec * 8;
-    const int64_t base = ok ? (s * H + h0 + hh) * C + vec * 8 : 0;
-    cp_async_16(sY1 + dst, y1 + base, ok);
-    cp_async_16(sY2 + dst, y2 + base, ok);
+    cp_async_row_vector<scalar_t, C>(y1, y2, s, H, h0, hh, vec, key, s >= 0 && hh < n_heads,
+                                     sY1, sY2);
   }
 }
 

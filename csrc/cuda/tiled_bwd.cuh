@@ -235,11 +235,9 @@ __global__ void __launch_bounds__(W * kWarpSize)
       const bool sorted = sd.img != nullptr;  // block-uniform
       // s: the chunk token's index (token space) or sorted position (sorted space), and
       // lse / D indexed by it
-      const int64_t s =
-          sorted ? stage_chunk_token_sorted(tid, k0, n_cols, sd, sBegin, sStart, w.a,
-                                            g.n_theta, sTok[nb], sImg[nb], sCol[nb])
-                 : stage_chunk_token(tid, k0, n_cols, order, image_id, cell, sBegin, sStart,
-                                     w.a, g.n_theta, sTok[nb], sImg[nb], sCol[nb]);
+      const int64_t s = stage_chunk_token_any(tid, k0, n_cols, sd, order, image_id, cell, sBegin,
+                                              sStart, w.a, g.n_theta, sTok[nb], sImg[nb],
+                                              sCol[nb]);
       if (KV) {
         const float* const lse_c = sorted ? sd.lse : lse;
         const float* const delta_c = sorted ? sd.delta : delta;

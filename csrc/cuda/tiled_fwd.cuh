@@ -222,13 +222,8 @@ __global__ void __launch_bounds__(W * kWarpSize, tile_min_blocks(C, W))
             k0, n_keys, sBegin, sStart, sorted ? nullptr : order, k, v, H, h0, n_heads, sK, sV);
         cp_async_commit();
         if (tid < kKeyChunk) {
-          if (sorted) {
-            stage_chunk_token_sorted(tid, k0, n_keys, sd, sBegin, sStart, w.a, g.n_theta,
-                                     sTok[0], sImg[0], sCol[0]);
-          } else {
-            stage_chunk_token(tid, k0, n_keys, order, image_id, cell, sBegin, sStart, w.a,
-                              g.n_theta, sTok[0], sImg[0], sCol[0]);
-          }
+          stage_chunk_token_any(tid, k0, n_keys, sd, order, image_id, cell, sBegin, sStart, w.a,
+                                g.n_theta, sTok[0], sImg[0], sCol[0]);
         }
         cp_async_wait<0>();
         __syncthreads();
