@@ -99,9 +99,9 @@ case $size in
         after=timing
         ;;
     pending)
-        # the pending ids first (scripts/gpu_tests_pending.txt: 24 ids, about 56 s on an H200
-        # by their recorded durations, 2026-12-23), then the other CUDA tests, with memcheck
-        # and racecheck beside them; builds took 121-162 s on 2026-12-22/23
+        # the pending ids first (scripts/gpu_tests_pending.txt, when it exists; 24 ids took 69 s
+        # on an H100, 2026-12-23), then the other CUDA tests, with memcheck and racecheck
+        # beside them; builds took 121-162 s on 2026-12-22/23
         limit=330
         export T_BUILD=175 T_TEST=140 T_SANITIZE=70
         ;;
