@@ -26,6 +26,9 @@
 #                                        #   auto rules but the 4x rig's, in two runs, 4x timing
 #   bash scripts/device_next.sh tiled-verify  # under 7 min: as tiled-tiny, then memcheck and
 #                                        #   racecheck, then 4x and 1M timing
+#   bash scripts/device_next.sh profile-4x-source  # ~5.5 min: build, then ncu's stall samples
+#                                        #   by instruction and source line on the 4x backward
+#                                        #   passes (scripts/ncu_source_summary.py summarises)
 #   bash scripts/device_next.sh profile-4x  # ~5 min: build, torch.profiler per-kernel times at
 #                                        #   4x, then ncu on the 4x backward kernels
 #                                        #   (auto: the warp kernel; CROSSDEPTH_OPS_CUDA_BWD=tiled
@@ -36,17 +39,17 @@
 # through scripts/device_call.sh ($OUT/all.tar.gz, summaries).
 # Pick the size from `status`'s budget_left_s: full, all-tests or all-tests-4x (timeout_s 600) from
 # 800 s, medium (timeout_s 450) from 620 s, warps (timeout_s 400) from 560 s, all-tests-short
-# (timeout_s 420) from 540 s, pending (timeout_s 350) from 500 s, short (timeout_s 300) from 460 s,
-# verify (timeout_s 340) from 450 s, goals-1M (timeout_s 490) from 600 s, warps-short or
-# profile-4x (timeout_s 320) from 440 s, goals (timeout_s 365) from 500 s, tiled-tiny (timeout_s
-# 240) from 380 s, tiled-verify (timeout_s 540) from 620 s, tiny (timeout_s 230) or warps-tiny
-# (timeout_s 170) from 360 s; below 360 s make no
+# (timeout_s 420) from 540 s, pending or profile-4x-source (timeout_s 350) from 500 s, short
+# (timeout_s 300) from 460 s, verify (timeout_s 340) from 450 s, goals-1M (timeout_s 490) from
+# 600 s, warps-short or profile-4x (timeout_s 320) from 440 s, goals (timeout_s 365) from 500 s,
+# tiled-tiny (timeout_s 240) from 380 s, tiled-verify (timeout_s 540) from 620 s, tiny
+# (timeout_s 230) or warps-tiny (timeout_s 170) from 360 s; below 360 s make no
 # call (refused as too little time and still charged: at 359 s left, 2026-12-22, a refusal cost 180
 # s). A failed start costs about 180 s (H100, then H200), so one failing from under 540 s ends the
 # session's device time. benchmarks/notes_cuda.md records each call and its cost.
 # Builds take 112-162 s now (16 jobs, 2026-12-22/23): the sizes whose T_BUILD is below 160 s
-# (all but all-tests-4x, goals, goals-1M, pending and tiled-verify) may stop in the build; raise
-# it there.
+# (all but all-tests-4x, goals, goals-1M, pending, profile-4x-source and tiled-verify) may stop
+# in the build; raise it there.
 # PATCHES (space-separated patch files under scripts/patches/, the ones waiting for a GPU) are
 # applied to this copy of the tree first (scripts/apply_patches.sh), so the build, the test
 # ids and the pending list are the patched tree's (on the device its copy; locally, yours).
@@ -145,6 +148,13 @@ case $size in
         export NCU_CONFIGS=4x NCU_KERNELS=attention_bwd
         direct="build profile"
         ;;
+    profile-4x-source)
+        # build, then ncu's stall samples by SASS instruction and source line on the 4x
+        # backward's two passes (device_run.sh's ncusrc stage); not yet run on a GPU
+        limit=330
+        export T_BUILD=175 T_NCU=130 NCU_CONFIGS=4x NCU_KERNELS=attention_bwd
+        direct="build ncusrc"
+        ;;
     all-tests)
         limit=570
         export T_BUILD=125 T_TEST=435
@@ -183,7 +193,7 @@ case $size in
         skip_ids='\[4x-'
         ;;
     *)
-        echo "usage: device_next.sh full|medium|warps|warps-short|warps-tiny|verify|pending|short|tiny|report|goals|goals-1M|all-tests|all-tests-4x|all-tests-short|tiled-tiny|tiled-verify|profile-4x"; exit 2 ;;
+        echo "usage: device_next.sh full|medium|warps|warps-short|warps-tiny|verify|pending|short|tiny|report|goals|goals-1M|all-tests|all-tests-4x|all-tests-short|tiled-tiny|tiled-verify|profile-4x|profile-4x-source"; exit 2 ;;
 esac
 # shellcheck disable=SC2086
 bash scripts/apply_patches.sh ${PATCHES:-} || exit 1

@@ -1,10 +1,13 @@
 #!/usr/bin/env bash
 # One script for the GPU machine: build the extension (sm_90), run the GPU tests, the
 # sanitizers and the benchmark report, and leave everything under $OUT.
-#   bash scripts/device_run.sh [build] [test] [sanitize] [timing] [profile] [public] [bench] [model]
-#   (default: all but profile and public; profile = per-kernel times via torch.profiler, then
-#   ncu on the attention kernels, NCU_KERNELS a regex of kernel names; public = where the
-#   public API's time goes, scripts/profile_public.py on PUBLIC_CONFIG, default paper)
+#   bash scripts/device_run.sh [build] [test] [sanitize] [timing] [profile] [ncusrc] [public]
+#                              [bench] [model]
+#   (default: all but profile, ncusrc and public; profile = per-kernel times via torch.profiler,
+#   then ncu on the attention kernels, NCU_KERNELS a regex of kernel names; ncusrc = ncu's
+#   stall samples by instruction and source line on NCU_KERNELS (default attention_bwd) at
+#   NCU_CONFIGS (default 4x); public = where the public API's time goes,
+#   scripts/profile_public.py on PUBLIC_CONFIG, default paper)
 #   TESTS  the test paths to run on the GPU (default: scripts/cuda_tests.sh's CUDA_TESTS)
 #   TESTS_FIRST  test ids run before TESTS, in a pytest run of their own (the pending ones)
 #   TEST_SHARDS  N > 1: TESTS' ids dealt to N pytest runs at once on the one GPU, balanced by
@@ -130,6 +133,39 @@ if has profile; then
                 > "$LOG/ncu_$cfg.log" 2>&1
             summary "ncu $cfg rc=$?"
         done
+    fi
+    pack
+fi
+if has ncusrc; then
+    # where the kernels' warps wait, by SASS instruction and by source line: ncu's PC sampling
+    # (SourceCounters, WarpStateStats; the build has -lineinfo) on launches 3-4 of NCU_KERNELS
+    # (default attention_bwd: the second step's two backward passes), each launch's source page
+    # exported and summarised (scripts/ncu_source_summary.py)
+    if command -v ncu > /dev/null; then
+        for cfg in ${NCU_CONFIGS:-4x}; do
+            rep=$LOG/ncu_src_$cfg
+            timeout "${T_NCU:-120}" ncu --kernel-name "regex:${NCU_KERNELS:-attention_bwd}" \
+                --launch-skip 2 --launch-count 2 --section LaunchStats --section WarpStateStats \
+                --section SourceCounters --import-source yes -f -o "$rep" \
+                $PY scripts/profile_cuda.py --configs "$cfg" --plain 3 > "$rep.log" 2>&1
+            summary "ncu source $cfg rc=$?"
+            f=$(ls "$rep".ncu-rep* 2> /dev/null | head -1)
+            [ -n "$f" ] || continue
+            ncu -i "$f" --page details > "${rep}_details.txt" 2>&1
+            for l in 0 1; do
+                for p in sass cuda; do
+                    x=${rep}_l${l}_$p
+                    ncu -i "$f" --page source --csv --print-source "$p" --launch-skip "$l" \
+                        --launch-count 1 > "$x.csv" 2> "$x.err"
+                    $PY scripts/ncu_source_summary.py "$x.csv" > "$x.txt" 2>&1
+                    summary "ncu source $cfg launch $l $p rc=$? $(sed -n 3p "$x.txt")"
+                done
+            done
+            # the report itself only where it can come back (16 MiB a file, all.tar.gz)
+            [ "$(stat -c %s "$f")" -gt 8000000 ] && rm -f "$f"
+        done
+    else
+        summary "ncusrc: no ncu"
     fi
     pack
 fi
