@@ -152,7 +152,7 @@ case $size in
         # build, then ncu's stall samples by SASS instruction and source line on the 4x
         # backward's two passes (device_run.sh's ncusrc stage); not yet run on a GPU
         limit=330
-        export T_BUILD=175 T_NCU=130 NCU_CONFIGS=4x NCU_KERNELS=attention_bwd
+        export T_BUILD=175 T_NCU=130  # ncusrc's defaults: NCU_CONFIGS=4x, attention_bwd
         direct="build ncusrc"
         ;;
     all-tests)

@@ -120,17 +120,25 @@ if has timing; then
     tail -5 "$LOG/timing.log"
     pack
 fi
+# ncu with the arguments after $3 on launches 3-4 of the kernels matching $2 in three plain steps
+# of scripts/profile_cuda.py at config $3, stopped after $1 seconds (the profile and ncusrc
+# stages).
+ncu_steps() {
+    local limit=$1 regex=$2 cfg=$3
+    shift 3
+    timeout "$limit" ncu --kernel-name "regex:$regex" --launch-skip 2 --launch-count 2 "$@" \
+        $PY scripts/profile_cuda.py --configs "$cfg" --plain 3
+}
 if has profile; then
     timeout "${T_PROFILE:-120}" $PY scripts/profile_cuda.py --out "$LOG" ${PROFILE_ARGS:-} > "$LOG/profile.log" 2>&1
     summary "profile rc=$?"
     grep -E "^== |attention|radix|Onesweep|kernel" "$LOG/profile.log" | cut -c1-200 | head -60
     if command -v ncu > /dev/null; then
         for cfg in ${NCU_CONFIGS:-paper 1M}; do
-            timeout "${T_NCU:-90}" ncu --kernel-name "regex:${NCU_KERNELS:-attention_(fwd|bwd)}" \
-                --launch-skip 2 --launch-count 2 --section SpeedOfLight --section Occupancy \
-                --section LaunchStats --section WarpStateStats --section MemoryWorkloadAnalysis \
-                --section SchedulerStats $PY scripts/profile_cuda.py --configs $cfg --plain 3 \
-                > "$LOG/ncu_$cfg.log" 2>&1
+            ncu_steps "${T_NCU:-90}" "${NCU_KERNELS:-attention_(fwd|bwd)}" "$cfg" \
+                --section SpeedOfLight --section Occupancy --section LaunchStats \
+                --section WarpStateStats --section MemoryWorkloadAnalysis \
+                --section SchedulerStats > "$LOG/ncu_$cfg.log" 2>&1
             summary "ncu $cfg rc=$?"
         done
     fi
@@ -144,10 +152,9 @@ if has ncusrc; then
     if command -v ncu > /dev/null; then
         for cfg in ${NCU_CONFIGS:-4x}; do
             rep=$LOG/ncu_src_$cfg
-            timeout "${T_NCU:-120}" ncu --kernel-name "regex:${NCU_KERNELS:-attention_bwd}" \
-                --launch-skip 2 --launch-count 2 --section LaunchStats --section WarpStateStats \
-                --section SourceCounters --import-source yes -f -o "$rep" \
-                $PY scripts/profile_cuda.py --configs "$cfg" --plain 3 > "$rep.log" 2>&1
+            ncu_steps "${T_NCU:-120}" "${NCU_KERNELS:-attention_bwd}" "$cfg" \
+                --section LaunchStats --section WarpStateStats --section SourceCounters \
+                --import-source yes -f -o "$rep" > "$rep.log" 2>&1
             summary "ncu source $cfg rc=$?"
             f=$(ls "$rep".ncu-rep* 2> /dev/null | head -1)
             [ -n "$f" ] || continue

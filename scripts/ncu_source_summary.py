@@ -94,7 +94,7 @@ def summarize(ex: Export, top: int = 40) -> str:
     for i, name in enumerate(ex.header):
         vals = [_number(r[i]) for r in ex.rows if i < len(r)]
         nums = [v for v in vals if v is not None]
-        if nums and len(nums) >= 0.5 * len(vals) and i not in (key_col,):
+        if nums and len(nums) >= 0.5 * len(vals) and i != key_col:
             totals[name] = sum(nums)
     out.append(f"rows: {len(ex.rows)}")
     for name, v in totals.items():

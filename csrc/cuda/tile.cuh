@@ -555,6 +555,26 @@ __device__ __forceinline__ void stage_chunk_rows(const int64_t* sTok,
   }
 }
 
+// The plain (unpipelined) chunk loop of the tiled kernels, for the whole block: for each chunk
+// of window keys k0 = 0, 64, ... < n_keys, after a barrier (the previous chunk consumed),
+// rows(k0) issues the chunk's rows through cp.async (stage_chunk_rows_direct: no staged token
+// needed), tokens(k0) stages its tokens while they are in flight (the caller picks the threads
+// tid < kKeyChunk), then one wait and one barrier cover both and consume() runs the products
+// on buffer 0: two barriers per chunk.
+template <typename Rows, typename Tokens, typename Consume>
+__device__ __forceinline__ void for_each_chunk_plain(int64_t n_keys, Rows&& rows,
+                                                     Tokens&& tokens, Consume&& consume) {
+  for (int64_t k0 = 0; k0 < n_keys; k0 += kKeyChunk) {
+    __syncthreads();
+    rows(k0);
+    cp_async_commit();
+    tokens(k0);
+    cp_async_wait<0>();
+    __syncthreads();
+    consume();
+  }
+}
+
 // The pipelined chunk loop of the tiled kernels (tiled_pipelined), for the whole block, which
 // owns the buffer rotation (token buffer nb = c % 3, row buffer buf = c & 1) and calls, for
 // chunks c < n_chunks only: tokens(c, nb) to stage chunk c's tokens (the caller picks the

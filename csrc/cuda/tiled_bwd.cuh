@@ -269,18 +269,18 @@ __global__ void __launch_bounds__(W * kWarpSize)
             consume(rows1(buf), rows2(buf), sCol[nb], sImg[nb], sLse[nb], sD[nb]);
           });
     } else {
-      for (int64_t k0 = 0; k0 < n_cols; k0 += kKeyChunk) {
-        __syncthreads();
-        // as the forward: the rows through their own positions, then the tokens, one barrier
-        stage_chunk_rows_direct<scalar_t, C, G, W * kWarpSize>(
-            k0, n_cols, sBegin, sStart, sd.img != nullptr ? nullptr : order, y1, y2, H, h0,
-            n_heads, sY1, sY2);
-        cp_async_commit();
-        if (tid < kKeyChunk) stage_tokens(k0, 0);
-        cp_async_wait<0>();
-        __syncthreads();
-        consume(rows1(0), rows2(0), sCol[0], sImg[0], sLse[0], sD[0]);
-      }
+      // as the forward: the rows through their own positions, then the tokens, one barrier
+      for_each_chunk_plain(
+          n_cols,
+          [&](int64_t k0) {
+            stage_chunk_rows_direct<scalar_t, C, G, W * kWarpSize>(
+                k0, n_cols, sBegin, sStart, sd.img != nullptr ? nullptr : order, y1, y2, H, h0,
+                n_heads, sY1, sY2);
+          },
+          [&](int64_t k0) {
+            if (tid < kKeyChunk) stage_tokens(k0, 0);
+          },
+          [&] { consume(rows1(0), rows2(0), sCol[0], sImg[0], sLse[0], sD[0]); });
     }
     if (!active) continue;
     reload_row_tokens(rt, u.w0, gid, order);

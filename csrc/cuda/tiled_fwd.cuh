@@ -213,22 +213,22 @@ __global__ void __launch_bounds__(W * kWarpSize, tile_min_blocks(C, W))
           },
           [&](int nb, int buf) { consume(rows_k(buf), rows_v(buf), sCol[nb], sImg[nb]); });
     } else {
-      for (int64_t k0 = 0; k0 < n_keys; k0 += kKeyChunk) {
-        __syncthreads();  // the previous chunk is consumed
-        // the rows first (cp.async, each thread through its key's own position), then the
-        // chunk tokens' columns and cameras while they are in flight; one barrier for both
-        const bool sorted = sd.img != nullptr;  // sorted space: k, v gathered
-        stage_chunk_rows_direct<scalar_t, C, G, W * kWarpSize>(
-            k0, n_keys, sBegin, sStart, sorted ? nullptr : order, k, v, H, h0, n_heads, sK, sV);
-        cp_async_commit();
-        if (tid < kKeyChunk) {
-          stage_chunk_token_any(tid, k0, n_keys, sd, order, image_id, cell, sBegin, sStart, w.a,
-                                g.n_theta, sTok[0], sImg[0], sCol[0]);
-        }
-        cp_async_wait<0>();
-        __syncthreads();
-        consume(rows_k(0), rows_v(0), sCol[0], sImg[0]);
-      }
+      // the rows first (each thread through its key's own position), then the chunk tokens'
+      // columns and cameras while they are in flight; one barrier for both
+      for_each_chunk_plain(
+          n_keys,
+          [&](int64_t k0) {
+            stage_chunk_rows_direct<scalar_t, C, G, W * kWarpSize>(
+                k0, n_keys, sBegin, sStart, sd.img != nullptr ? nullptr : order, k, v, H, h0,
+                n_heads, sK, sV);
+          },
+          [&](int64_t k0) {
+            if (tid < kKeyChunk) {
+              stage_chunk_token_any(tid, k0, n_keys, sd, order, image_id, cell, sBegin, sStart,
+                                    w.a, g.n_theta, sTok[0], sImg[0], sCol[0]);
+            }
+          },
+          [&] { consume(rows_k(0), rows_v(0), sCol[0], sImg[0]); });
     }
     if (!active) continue;
     float inv[2];
