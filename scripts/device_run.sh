@@ -17,6 +17,8 @@
 #   BENCH2_ARGS  arguments of a second report run after the first (into $OUT/run/report2)
 #   SAN_TOOLS  compute-sanitizer tools (default: memcheck racecheck)
 #   PROFILE_ARGS  extra arguments of scripts/profile_cuda.py (e.g. --configs 4x)
+#   NCU_OBJECTS  the ncusrc stage's objects to list by source line (a glob of build/temp*/
+#                csrc/cuda/*.o names; default windowed_attention_*)
 #   NCU_CONFIGS, NCU_KERNELS  the profile stage's ncu configs (default: paper 1M) and kernel-name
 #              regex (default: attention_(fwd|bwd))
 #   T_BUILD, T_TEST, T_SANITIZE, T_TIMING, T_BENCH, T_MODEL  per-stage time limits [s]
@@ -147,9 +149,28 @@ fi
 if has ncusrc; then
     # where the kernels' warps wait, by SASS instruction and by source line: ncu's PC sampling
     # (SourceCounters, WarpStateStats; the build has -lineinfo) on launches 3-4 of NCU_KERNELS
-    # (default attention_bwd: the second step's two backward passes), each launch's source page
-    # exported and summarised (scripts/ncu_source_summary.py)
+    # (default attention_bwd: the second step's two backward passes), each launch's SASS page
+    # exported and summarised (scripts/ncu_source_summary.py), by instruction and, through an
+    # nvdisasm -g listing of the built objects NCU_OBJECTS (made while ncu runs; it stays in
+    # /tmp, 30-90 MB), by source line. ncu's own CUDA-line page came back without its metric
+    # columns (H100, 2026-12-23), so it is not exported.
     if command -v ncu > /dev/null; then
+        lst=/tmp/ncu_listing.sass
+        cuda_bin=${CUDA_HOME:-/usr/local/cuda}/bin
+        objdump=$(command -v cuobjdump || echo "$cuda_bin/cuobjdump")
+        disasm=$(command -v nvdisasm || echo "$cuda_bin/nvdisasm")
+        (
+            : > "$lst"
+            for o in $(ls build/temp*/csrc/cuda/${NCU_OBJECTS:-windowed_attention_*}.o 2> /dev/null); do
+                d=$(mktemp -d)
+                (cd "$d" && "$objdump" -xelf all "$OLDPWD/$o" > /dev/null 2>&1)
+                for c in "$d"/*.cubin; do
+                    [ -f "$c" ] && "$disasm" -g -c "$c" >> "$lst" 2> /dev/null
+                done
+                rm -rf "$d"
+            done
+        ) &
+        lst_pid=$!
         for cfg in ${NCU_CONFIGS:-4x}; do
             rep=$LOG/ncu_src_$cfg
             ncu_steps "${T_NCU:-120}" "${NCU_KERNELS:-attention_bwd}" "$cfg" \
@@ -159,14 +180,15 @@ if has ncusrc; then
             f=$(ls "$rep".ncu-rep* 2> /dev/null | head -1)
             [ -n "$f" ] || continue
             ncu -i "$f" --page details > "${rep}_details.txt" 2>&1
+            wait "$lst_pid" 2> /dev/null
+            summary "listing $(grep -c '^\.text\.' "$lst" 2> /dev/null) functions"
             for l in 0 1; do
-                for p in sass cuda; do
-                    x=${rep}_l${l}_$p
-                    ncu -i "$f" --page source --csv --print-source "$p" --launch-skip "$l" \
-                        --launch-count 1 > "$x.csv" 2> "$x.err"
-                    $PY scripts/ncu_source_summary.py "$x.csv" > "$x.txt" 2>&1
-                    summary "ncu source $cfg launch $l $p rc=$? $(sed -n 3p "$x.txt")"
-                done
+                x=${rep}_l${l}_sass
+                ncu -i "$f" --page source --csv --print-source sass --launch-skip "$l" \
+                    --launch-count 1 > "$x.csv" 2> "$x.err"
+                $PY scripts/ncu_source_summary.py "$x.csv" --listing "$lst" > "$x.txt" 2>&1
+                summary "ncu source $cfg launch $l rc=$? $(sed -n 3p "$x.txt")"
+                grep -A12 "^by source line" "$x.txt" | cut -c1-160
             done
             # the report itself only where it can come back (16 MiB a file, all.tar.gz)
             [ "$(stat -c %s "$f")" -gt 8000000 ] && rm -f "$f"

@@ -1,7 +1,7 @@
 """Where a kernel's warps wait, by instruction or source line: a summary of an
 ``ncu --import REP --page source --csv --print-source sass`` (or ``cuda``) export.
 
-    python3 scripts/ncu_source_summary.py EXPORT.csv [--top 40]
+    python3 scripts/ncu_source_summary.py EXPORT.csv [--top 40] [--listing LISTING.sass]
 
 The export has one row per SASS instruction (or CUDA source line, with its "File Path"
 sections) and, among its columns, the PC-sampling counts ("Warp Stall Sampling (All
@@ -11,15 +11,24 @@ most stall samples (with their share and running total) and, for SASS, the sampl
 The column names are found by their words, not fixed positions, so exports of other ncu
 versions read the same; an export without a sampling column prints its header and exits 2
 (scripts/device_run.sh's ``ncusrc`` stage writes these exports; the 4x backward's waits are
-the open question of benchmarks/notes_cuda.md, sessions 46-47).
+the open question of benchmarks/notes_cuda.md, sessions 46-47). ncu 2025's SASS export lists
+each instruction twice (the whole table again): repeated rows are dropped.
+
+ncu's CUDA-line page (``--print-source cuda``) came back without its metric columns in the
+first run (H100, 2026-12-23), so the lines come from the build instead: ``--listing`` takes
+``nvdisasm -g`` output of the kernels' cubins (``cuobjdump -xelf all`` of the objects). The
+function whose instructions match the export's (same count, nearly all opcodes equal) gives
+each address its source line (the innermost one, as ``-g`` prints it), and the summary adds
+the lines that hold the most samples, with their stall reasons and source text.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import re
 import sys
-from collections import defaultdict
+from collections import Counter, defaultdict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,6 +53,7 @@ class Export:
     header: list[str]
     rows: list[list[str]] = field(default_factory=list)
     sections: list[str] = field(default_factory=list)
+    repeated: int = 0  # rows dropped as repeats of earlier ones
 
     def column(self, *words: str) -> int | None:
         """Index of the first column whose lower-case name contains all ``words``."""
@@ -66,15 +76,23 @@ def read_export(lines: Sequence[str]) -> Export | None:
         return None
     ex = Export(header=[c.strip() for c in reader[start]])
     section = ""
+    seen: set[tuple[str, ...]] = set()
     for r in reader[start + 1:]:
         cells = [c for c in r if c.strip()]
         if not cells:
             continue
-        if len(cells) == 1 or r[0].strip().lower().startswith("file path"):
+        if r[0].strip().lower() == "kernel name":  # the table listed again after it
+            continue
+        if len(cells) == 1 or r[0].strip().lower().startswith(("file path", "file name")):
             section = " ".join(c.strip() for c in cells)
             continue
         if [c.strip() for c in r] == ex.header:  # a repeated header (one per section)
             continue
+        key = (section, *r)
+        if key in seen:  # the table listed again (ncu 2025, SASS)
+            ex.repeated += 1
+            continue
+        seen.add(key)
         ex.rows.append(r)
         ex.sections.append(section)
     return ex
@@ -96,7 +114,8 @@ def summarize(ex: Export, top: int = 40) -> str:
         nums = [v for v in vals if v is not None]
         if nums and len(nums) >= 0.5 * len(vals) and i != key_col:
             totals[name] = sum(nums)
-    out.append(f"rows: {len(ex.rows)}")
+    out.append(f"rows: {len(ex.rows)}"
+               + (f" ({ex.repeated} repeated rows dropped)" if ex.repeated else ""))
     for name, v in totals.items():
         out.append(f"total {name}: {v:,.0f}")
     total = totals.get(ex.header[s_col], 0.0) or 1.0
@@ -105,12 +124,24 @@ def summarize(ex: Export, top: int = 40) -> str:
         return (_number(r[s_col]) if s_col < len(r) else None) or 0.0
 
     ranked = sorted(range(len(ex.rows)), key=lambda j: -samples(ex.rows[j]))
+    # beside each row: the not-issued samples and instructions executed, then its three
+    # largest stall reasons
     shown_cols = [i for i, n in enumerate(ex.header)
-                  if i != s_col and n in totals and ("stall" in n.lower()
-                                                     or "executed" in n.lower())]
+                  if i != s_col and n in totals and (n.lower() == "instructions executed"
+                                                     or "not-issued" in n.lower())]
+    stall_cols = [i for i, n in enumerate(ex.header) if n in totals
+                  and n.lower().startswith("stall_") and "not issued" not in n.lower()]
+
+    def reasons(r: list[str]) -> str:
+        vals = sorted(((_number(r[i]) or 0.0, ex.header[i][len("stall_"):])
+                       for i in stall_cols if i < len(r)), reverse=True)[:3]
+        text = ", ".join(f"{k} {v:,.0f}" for v, k in vals if v > 0)
+        return f" [{text}]" if text else ""
+
     out.append("")
     out.append(f"top {top} rows by {ex.header[s_col]} (share, running share"
-               + "".join(f", {ex.header[i]}" for i in shown_cols) + "):")
+               + "".join(f", {ex.header[i]}" for i in shown_cols)
+               + (", top stall reasons" if stall_cols else "") + "):")
     run = 0.0
     for j in ranked[:top]:
         r = ex.rows[j]
@@ -120,7 +151,7 @@ def summarize(ex: Export, top: int = 40) -> str:
         run += v
         key = r[key_col].strip() if key_col is not None and key_col < len(r) else str(j)
         src = r[src_col].strip() if src_col is not None and src_col < len(r) else ""
-        extra = "".join(f" {r[i].strip()}" for i in shown_cols if i < len(r))
+        extra = "".join(f" {r[i].strip()}" for i in shown_cols if i < len(r)) + reasons(r)
         sec = f" [{Path(ex.sections[j]).name}]" if ex.sections[j] else ""
         out.append(f"{v / total:6.1%} {run / total:6.1%} {key}{sec}:{extra}  {src[:110]}")
     # SASS: samples by opcode (the source cell's first word, predicates such as @P0 skipped)
@@ -140,10 +171,135 @@ def summarize(ex: Export, top: int = 40) -> str:
     return "\n".join(out)
 
 
+_FUNC = re.compile(r"^\.text\.(\S+):\s*$")
+_LINE = re.compile(r'^\s*//## File "([^"]+)", line (\d+)')
+_INSN = re.compile(r"^\s*/\*([0-9a-f]{4,6})\*/\s+(.*?)\s*;?\s*$")
+
+
+@dataclass
+class Function:
+    """One function of an ``nvdisasm -g`` listing: its name and, per instruction in address
+    order, the offset, the source line ``(file, line)`` in force there and the text."""
+
+    name: str
+    offsets: list[int] = field(default_factory=list)
+    lines: list[tuple[str, int] | None] = field(default_factory=list)
+    texts: list[str] = field(default_factory=list)
+
+
+def read_listing(lines: Sequence[str]) -> list[Function]:
+    """The functions of an ``nvdisasm -g`` listing (``.text.NAME:`` opens one; a ``//## File
+    "F", line N`` comment sets the line of the instructions after it)."""
+    funcs: list[Function] = []
+    line: tuple[str, int] | None = None
+    for text in lines:
+        m = _FUNC.match(text)
+        if m:
+            funcs.append(Function(m.group(1)))
+            line = None
+            continue
+        if not funcs:
+            continue
+        m = _LINE.match(text)
+        if m:
+            line = (m.group(1), int(m.group(2)))
+            continue
+        m = _INSN.match(text)
+        if m:
+            f = funcs[-1]
+            f.offsets.append(int(m.group(1), 16))
+            f.lines.append(line)
+            f.texts.append(m.group(2))
+    return funcs
+
+
+def _opcode(text: str) -> str:
+    words = [w for w in text.split() if not w.startswith("@")]
+    return words[0] if words else ""
+
+
+def match_function(ex: Export, funcs: Sequence[Function],
+                   min_agree: float = 0.95) -> tuple[Function, float] | None:
+    """The listing's function whose instructions are the export's: the same count and the
+    largest share (at least ``min_agree``) of equal opcodes, address by address."""
+    src_col = ex.column("source")
+    if src_col is None:
+        return None
+    ops = [_opcode(r[src_col]) if src_col < len(r) else "" for r in ex.rows]
+    best: tuple[Function, float] | None = None
+    for f in funcs:
+        if len(f.texts) != len(ops) or not ops:
+            continue
+        agree = sum(a == _opcode(b) for a, b in zip(ops, f.texts, strict=True)) / len(ops)
+        if agree >= min_agree and (best is None or agree > best[1]):
+            best = (f, agree)
+    return best
+
+
+def _source_text(path: str, line: int, cache: dict[str, list[str] | None]) -> str:
+    """Line ``line`` of ``path`` (or of this repository's file of the same path below csrc/,
+    where the build ran elsewhere); empty when neither can be read."""
+    if path not in cache:
+        cands = [Path(path)]
+        if "/csrc/" in path:
+            cands.append(Path(__file__).resolve().parents[1] / "csrc" / path.split("/csrc/")[-1])
+        cache[path] = None
+        for c in cands:
+            try:
+                cache[path] = c.read_text(errors="replace").splitlines()
+                break
+            except OSError:
+                continue
+    text = cache[path]
+    return text[line - 1].strip() if text is not None and 0 < line <= len(text) else ""
+
+
+def summarize_lines(ex: Export, func: Function, top: int = 40) -> str:
+    """The export's samples summed by source line through ``func`` (the matched listing
+    function): the ``top`` lines with their share, running share, instructions executed and
+    three largest stall reasons, then their source text."""
+    s_col = ex.column(SAMPLES)
+    e_col = ex.column("instructions executed")
+    assert s_col is not None
+    stall_cols = [i for i, n in enumerate(ex.header)
+                  if n.lower().startswith("stall_") and "not issued" not in n.lower()]
+    samples: dict[tuple[str, int] | None, float] = defaultdict(float)
+    executed: dict[tuple[str, int] | None, float] = defaultdict(float)
+    reasons: dict[tuple[str, int] | None, Counter[str]] = defaultdict(Counter)
+
+    def num(r: list[str], i: int | None) -> float:
+        return (_number(r[i]) if i is not None and i < len(r) else None) or 0.0
+
+    for r, line in zip(ex.rows, func.lines, strict=True):
+        samples[line] += num(r, s_col)
+        executed[line] += num(r, e_col)
+        for i in stall_cols:
+            reasons[line][ex.header[i][len("stall_"):]] += num(r, i)
+    total = sum(samples.values()) or 1.0
+    cache: dict[str, list[str] | None] = {}
+    out = [f"by source line ({func.name[:80]}; {len(samples)} lines; share, running share, "
+           "instructions executed, top stall reasons, source):"]
+    run = 0.0
+    for line in sorted(samples, key=lambda k: -samples[k])[:top]:
+        v = samples[line]
+        if v <= 0:
+            break
+        run += v
+        where = f"{Path(line[0]).name}:{line[1]}" if line else "?"
+        why = ", ".join(f"{k} {c:,.0f}" for k, c in reasons[line].most_common(3) if c > 0)
+        text = _source_text(*line, cache) if line else ""
+        out.append(f"{v / total:6.1%} {run / total:6.1%} {where:24s} {executed[line]:>12,.0f}"
+                   f"  [{why}]  {text[:90]}")
+    return "\n".join(out)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("export", type=Path, help="an ncu --page source --csv export")
     ap.add_argument("--top", type=int, default=40, help="rows to list (default 40)")
+    ap.add_argument("--listing", type=Path, action="append", default=[],
+                    help="nvdisasm -g output of the kernels' cubins (repeatable): adds the "
+                         "samples by source line")
     args = ap.parse_args(argv)
     lines = args.export.read_text(errors="replace").splitlines()
     ex = read_export(lines)
@@ -154,6 +310,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     print(f"== {args.export.name}")
     print(summarize(ex, args.top))
+    if args.listing:
+        funcs = [f for p in args.listing
+                 for f in read_listing(p.read_text(errors="replace").splitlines())]
+        found = match_function(ex, funcs)
+        print("")
+        if found is None:
+            print(f"by source line: no function of {len(funcs)} in the listing has the "
+                  f"export's {len(ex.rows)} instructions")
+            return 3
+        print(f"(listing function matched: {found[1]:.1%} of the opcodes equal)")
+        print(summarize_lines(ex, found[0], args.top))
     return 0
 
 

@@ -72,3 +72,65 @@ def test_export_without_sampling_column_exits_2(tmp_path, capsys):
     q.write_text(SASS)
     assert ns.main([str(q), "--top", "2"]) == 0
     assert "== s.csv" in capsys.readouterr().out
+
+
+# ncu 2025's SASS export: the table, a "Kernel Name" row, then the same table again
+SASS_TWICE = ('"Kernel Name","void k(int)"\n'
+              '"Address","Source","Warp Stall Sampling (All Samples)","Instructions Executed",'
+              '"stall_barrier","stall_long_sb"\n'
+              '"0x7f00","LDG.E R4, desc[UR4][R2.64]","60","4","0","55"\n'
+              '"0x7f10","BAR.SYNC.DEFER_BLOCKING 0x0","30","4","28","0"\n'
+              '"0x7f20","@P0 IADD3 R1, R1, 0x1, RZ","10","4","0","0"\n')
+SASS_TWICE += SASS_TWICE
+
+LISTING = """\
+.text._Z5otherv:
+        /*0000*/                   EXIT ;
+.text._Z1ki:
+\t//## File "/elsewhere/csrc/cuda/tile.cuh", line 3
+        /*0000*/                   LDG.E R4, desc[UR4][R2.64] ;
+\t//## File "/elsewhere/csrc/cuda/tile.cuh", line 7
+        /*0010*/                   BAR.SYNC.DEFER_BLOCKING 0x0 ;
+\t//## File "/elsewhere/csrc/cuda/tile.cuh", line 3
+        /*0020*/              @P0  IADD3 R1, R1, 0x1, RZ ;
+"""
+
+
+def test_repeated_table_is_dropped_and_rows_show_their_stall_reasons():
+    ex = ns.read_export(SASS_TWICE.splitlines())
+    assert ex is not None and len(ex.rows) == 3 and ex.repeated == 3
+    text = ns.summarize(ex, top=3)
+    assert text.splitlines()[0] == "rows: 3 (3 repeated rows dropped)"
+    assert "total Warp Stall Sampling (All Samples): 100" in text
+    first = next(x for x in text.splitlines() if x.startswith(" 60.0%"))
+    assert "[long_sb 55]" in first and "0x7f00: 4" in first
+
+
+def test_listing_gives_the_samples_by_source_line(tmp_path, capsys):
+    ex = ns.read_export(SASS_TWICE.splitlines())
+    funcs = ns.read_listing(LISTING.splitlines())
+    assert [f.name for f in funcs] == ["_Z5otherv", "_Z1ki"]
+    assert funcs[1].offsets == [0, 0x10, 0x20]
+    assert funcs[1].lines == [("/elsewhere/csrc/cuda/tile.cuh", 3),
+                              ("/elsewhere/csrc/cuda/tile.cuh", 7),
+                              ("/elsewhere/csrc/cuda/tile.cuh", 3)]
+    found = ns.match_function(ex, funcs)
+    assert found is not None and found[0].name == "_Z1ki" and found[1] == 1.0
+    text = ns.summarize_lines(ex, found[0], top=5)
+    rows = text.splitlines()[1:]
+    # line 3 holds 70 of the 100 samples (two instructions), line 7 the barrier's 30; the
+    # source text comes from this repository's csrc/ (the listing's path is elsewhere)
+    assert rows[0].split()[:4] == ["70.0%", "70.0%", "tile.cuh:3", "8"]
+    assert "[long_sb 55]" in rows[0]
+    assert rows[1].split()[:4] == ["30.0%", "100.0%", "tile.cuh:7", "4"]
+    here = (ROOT / "csrc" / "cuda" / "tile.cuh").read_text().splitlines()
+    assert here[6].strip() and rows[1].endswith(here[6].strip()[:90])
+    # through main: the listing file; one whose functions do not match exits 3
+    csv_path, lst = tmp_path / "k.csv", tmp_path / "k.sass"
+    csv_path.write_text(SASS_TWICE)
+    lst.write_text(LISTING)
+    assert ns.main([str(csv_path), "--listing", str(lst)]) == 0
+    assert "100.0% of the opcodes equal" in capsys.readouterr().out
+    lst.write_text(LISTING.replace("BAR.SYNC", "NOP"))
+    assert ns.main([str(csv_path), "--listing", str(lst), "--top", "2"]) == 3
+    assert "no function of 2 in the listing" in capsys.readouterr().out
