@@ -334,20 +334,36 @@ __device__ __forceinline__ void reload_row_tokens(RowTokens& rt, int64_t w0, int
 // of n-tile nt, row gid + 8 (e >> 1), key nt * 8 + 2 tig + (e & 1)): in the row's strip window
 // and (with exclude_same_image) of another camera. Zero on every lane of a warp means the
 // chunk adds nothing to the warp's rows, and the warp skips it (bit-identically: its
-// softmax and gradient terms would all be exact zeros).
+// softmax and gradient terms would all be exact zeros). sCol and sImg must be 16-byte aligned
+// (kChunkAlign): a thread's two keys of an n-tile are adjacent, so it reads their columns as
+// one 8-byte word and their cameras as one 16-byte word (8 + 8 shared loads a chunk), and the
+// tests are evaluated without short-circuit, so no load is predicated per entry. Before
+// (change 24), each entry loaded its key's camera under its own predicate and set its bit
+// with a clear and a conditional set: about 450 instructions a warp and chunk where these
+// take about 200 (sm_90, the 4x dK/dV pass), and on an H100 at 4x the ncu samples of the mask
+// were 17-20% of each backward pass's; with it the 4x forward took 0.662 against 0.756-0.762
+// ms and the backward 1.652-1.655 against 1.892-1.895 (benchmarks/results/
+// device_nvidia-h100_2026-12-23_1936_ab-chunk_mask_vec). Same bits, so bit-identical.
+constexpr int kChunkAlign = 16;
 __device__ __forceinline__ uint32_t chunk_mask(const RowTokens& rt, const int* sCol,
                                                const int64_t* sImg, int len1,
                                                bool exclude_same_image, int tig) {
+  const unsigned ulen = static_cast<unsigned>(len1);
   uint32_t bits = 0u;
 #pragma unroll
   for (int nt = 0; nt < kKeyChunk / 8; ++nt) {
+    const int key = nt * 8 + 2 * tig;
+    const int2 kc = *reinterpret_cast<const int2*>(sCol + key);
+    longlong2 ki = make_longlong2(0, 0);
+    if (exclude_same_image) ki = *reinterpret_cast<const longlong2*>(sImg + key);
 #pragma unroll
     for (int e = 0; e < 4; ++e) {
       const int r = e >> 1;
-      const int key = nt * 8 + 2 * tig + (e & 1);
-      const bool ok = in_strip_window(sCol[key], rt.col[r], len1) &&
-                      !(exclude_same_image && sImg[key] == rt.img[r]);
-      bits |= (ok ? 1u : 0u) << (nt * 4 + e);
+      const int col = (e & 1) ? kc.y : kc.x;
+      const int64_t img = (e & 1) ? ki.y : ki.x;
+      const bool in_window = static_cast<unsigned>(col - rt.col[r]) < ulen;
+      const bool other = !exclude_same_image || img != rt.img[r];
+      if (in_window & other) bits |= 1u << (nt * 4 + e);
     }
   }
   return bits;

@@ -95,8 +95,8 @@ __global__ void __launch_bounds__(W * kWarpSize)
   scalar_t* const sY1 = reinterpret_cast<scalar_t*>(tiled_smem);
   scalar_t* const sY2 = sY1 + NR * G * kHeadTile;
   __shared__ int64_t sTok[NB][kKeyChunk];
-  __shared__ int64_t sImg[NB][kKeyChunk];
-  __shared__ int sCol[NB][kKeyChunk];
+  __shared__ __align__(kChunkAlign) int64_t sImg[NB][kKeyChunk];  // chunk_mask: aligned
+  __shared__ __align__(kChunkAlign) int sCol[NB][kKeyChunk];
   __shared__ float sLse[NB][G][kKeyChunk];  // KV: lse of the chunk's queries (exp2 domain)
   __shared__ float sD[NB][G][kKeyChunk];    // KV: D of the chunk's queries
   __shared__ int64_t sBegin[kMaxRanges];

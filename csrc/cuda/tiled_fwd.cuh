@@ -76,8 +76,8 @@ __global__ void __launch_bounds__(W * kWarpSize, tile_min_blocks(C, W))
   scalar_t* const sK = reinterpret_cast<scalar_t*>(tiled_smem);
   scalar_t* const sV = sK + NR * G * kHeadTile;
   __shared__ int64_t sTok[NB][kKeyChunk];
-  __shared__ int64_t sImg[NB][kKeyChunk];
-  __shared__ int sCol[NB][kKeyChunk];
+  __shared__ __align__(kChunkAlign) int64_t sImg[NB][kKeyChunk];  // chunk_mask: aligned
+  __shared__ __align__(kChunkAlign) int sCol[NB][kKeyChunk];
   __shared__ int64_t sBegin[kMaxRanges];
   __shared__ int64_t sStart[kMaxRanges + 1];
   __shared__ int sRanges;
