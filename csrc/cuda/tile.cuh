@@ -348,7 +348,6 @@ constexpr int kChunkAlign = 16;
 __device__ __forceinline__ uint32_t chunk_mask(const RowTokens& rt, const int* sCol,
                                                const int64_t* sImg, int len1,
                                                bool exclude_same_image, int tig) {
-  const unsigned ulen = static_cast<unsigned>(len1);
   uint32_t bits = 0u;
 #pragma unroll
   for (int nt = 0; nt < kKeyChunk / 8; ++nt) {
@@ -361,7 +360,7 @@ __device__ __forceinline__ uint32_t chunk_mask(const RowTokens& rt, const int* s
       const int r = e >> 1;
       const int col = (e & 1) ? kc.y : kc.x;
       const int64_t img = (e & 1) ? ki.y : ki.x;
-      const bool in_window = static_cast<unsigned>(col - rt.col[r]) < ulen;
+      const bool in_window = in_strip_window(col, rt.col[r], len1);
       const bool other = !exclude_same_image || img != rt.img[r];
       if (in_window & other) bits |= 1u << (nt * 4 + e);
     }
