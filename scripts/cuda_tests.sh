@@ -7,3 +7,13 @@ test_ids() {
     # shellcheck disable=SC2068
     ${PY:-python3} -m pytest --co -q -p no:cacheprovider $@ 2> /dev/null | grep '::'
 }
+# pending_ids FILE [-v]: the test ids on stdin that FILE lists (with -v: those it does not).
+# A line of FILE is a whole id, or a test function's id without parameters
+# (path::test_name), which stands for every parametrization of it; # starts a comment.
+pending_ids() {
+    awk -v invert="${2:-}" '
+        NR == FNR { if ($0 != "" && $0 !~ /^#/) want[$0] = 1; next }
+        { base = $0; sub(/\[.*$/, "", base); hit = ($0 in want) || (base in want) }
+        (invert == "-v") != hit { print }
+    ' "$1" -
+}

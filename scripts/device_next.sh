@@ -34,8 +34,8 @@
 #                                        #   (auto: the warp kernel; CROSSDEPTH_OPS_CUDA_BWD=tiled
 #                                        #   in the environment profiles the tiled passes)
 # Each builds (sm_90); the test sizes run the CUDA tests with the sanitizers beside them, the
-# ones listed in scripts/gpu_tests_pending.txt (when it exists: never run on a GPU) first,
-# then the rest in file order; report and goals run the benchmark report. Files come back
+# ones listed in scripts/gpu_tests_pending.txt (when it exists: never run on a GPU; whole ids,
+# or a test function's id for all its parametrizations) first, then the rest in file order; report and goals run the benchmark report. Files come back
 # through scripts/device_call.sh ($OUT/all.tar.gz, summaries).
 # Pick the size from `status`'s budget_left_s: full, all-tests or all-tests-4x (timeout_s 600) from
 # 800 s, medium (timeout_s 450) from 620 s, warps (timeout_s 400) from 560 s, all-tests-short
@@ -217,9 +217,9 @@ TESTS_FIRST=
 if [ -z "$ids" ]; then
     TESTS=$CUDA_TESTS
 elif [ -f "$pending" ]; then
-    want=$(grep -v '^#' "$pending")
-    TESTS_FIRST=$(grep -xF -f <(echo "$want") <<< "$ids" | tr '\n' ' ')
-    TESTS=$(grep -vxF -f <(echo "$want") <<< "$ids" | tr '\n' ' ')
+    # whole ids, or a test function's id standing for all its parametrizations (pending_ids)
+    TESTS_FIRST=$(pending_ids "$pending" <<< "$ids" | tr '\n' ' ')
+    TESTS=$(pending_ids "$pending" -v <<< "$ids" | tr '\n' ' ')
 else
     TESTS=$(tr '\n' ' ' <<< "$ids")
 fi
