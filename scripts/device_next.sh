@@ -35,8 +35,9 @@
 #                                        #   in the environment profiles the tiled passes)
 # Each builds (sm_90); the test sizes run the CUDA tests with the sanitizers beside them, the
 # ones listed in scripts/gpu_tests_pending.txt (when it exists: never run on a GPU; whole ids,
-# or a test function's id for all its parametrizations) first, then the rest in file order; report and goals run the benchmark report. Files come back
-# through scripts/device_call.sh ($OUT/all.tar.gz, summaries).
+# or a test function's id for all its parametrizations) first, then the rest in file order;
+# report and goals run the benchmark report. Files come back through scripts/device_call.sh
+# ($OUT/all.tar.gz, summaries).
 # Pick the size from `status`'s budget_left_s: full, all-tests or all-tests-4x (timeout_s 600) from
 # 800 s, medium (timeout_s 450) from 620 s, warps (timeout_s 400) from 560 s, all-tests-short
 # (timeout_s 420) from 540 s, pending or profile-4x-source (timeout_s 350) from 500 s, short
@@ -150,7 +151,7 @@ case $size in
         ;;
     profile-4x-source)
         # build, then ncu's stall samples by SASS instruction and source line on the 4x
-        # backward's two passes (device_run.sh's ncusrc stage); not yet run on a GPU
+        # backward's two passes (device_run.sh's ncusrc stage; first run on an H100, 2026-12-23)
         limit=330
         export T_BUILD=175 T_NCU=130  # ncusrc's defaults: NCU_CONFIGS=4x, attention_bwd
         direct="build ncusrc"

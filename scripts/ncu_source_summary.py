@@ -46,6 +46,17 @@ def _number(text: str) -> float | None:
         return None
 
 
+def _value(r: list[str], i: int | None) -> float:
+    """Cell ``i`` of row ``r`` as a number; 0 where it is missing or not a number."""
+    return (_number(r[i]) if i is not None and i < len(r) else None) or 0.0
+
+
+def _opcode(text: str) -> str:
+    """The opcode of a SASS source cell: its first word, predicates such as @P0 skipped."""
+    words = [w for w in text.split() if not w.startswith("@")]
+    return words[0] if words else ""
+
+
 @dataclass
 class Export:
     """One export: its header, its data rows and the section (file) each row came from."""
@@ -62,6 +73,11 @@ class Export:
             if all(w in low for w in words):
                 return i
         return None
+
+    def stall_columns(self) -> list[int]:
+        """The per-reason stall sample columns (``stall_*``, not the not-issued ones)."""
+        return [i for i, n in enumerate(self.header)
+                if n.lower().startswith("stall_") and "not issued" not in n.lower()]
 
 
 def read_export(lines: Sequence[str]) -> Export | None:
@@ -121,7 +137,7 @@ def summarize(ex: Export, top: int = 40) -> str:
     total = totals.get(ex.header[s_col], 0.0) or 1.0
 
     def samples(r: list[str]) -> float:
-        return (_number(r[s_col]) if s_col < len(r) else None) or 0.0
+        return _value(r, s_col)
 
     ranked = sorted(range(len(ex.rows)), key=lambda j: -samples(ex.rows[j]))
     # beside each row: the not-issued samples and instructions executed, then its three
@@ -129,11 +145,10 @@ def summarize(ex: Export, top: int = 40) -> str:
     shown_cols = [i for i, n in enumerate(ex.header)
                   if i != s_col and n in totals and (n.lower() == "instructions executed"
                                                      or "not-issued" in n.lower())]
-    stall_cols = [i for i, n in enumerate(ex.header) if n in totals
-                  and n.lower().startswith("stall_") and "not issued" not in n.lower()]
+    stall_cols = [i for i in ex.stall_columns() if ex.header[i] in totals]
 
     def reasons(r: list[str]) -> str:
-        vals = sorted(((_number(r[i]) or 0.0, ex.header[i][len("stall_"):])
+        vals = sorted(((_value(r, i), ex.header[i][len("stall_"):])
                        for i in stall_cols if i < len(r)), reverse=True)[:3]
         text = ", ".join(f"{k} {v:,.0f}" for v, k in vals if v > 0)
         return f" [{text}]" if text else ""
@@ -154,14 +169,13 @@ def summarize(ex: Export, top: int = 40) -> str:
         extra = "".join(f" {r[i].strip()}" for i in shown_cols if i < len(r)) + reasons(r)
         sec = f" [{Path(ex.sections[j]).name}]" if ex.sections[j] else ""
         out.append(f"{v / total:6.1%} {run / total:6.1%} {key}{sec}:{extra}  {src[:110]}")
-    # SASS: samples by opcode (the source cell's first word, predicates such as @P0 skipped)
+    # SASS: samples by opcode (without its modifiers)
     if src_col is not None and key_col is not None and "address" in ex.header[key_col].lower():
         by_op: dict[str, float] = defaultdict(float)
         for r in ex.rows:
-            words = r[src_col].split() if src_col < len(r) else []
-            words = [w for w in words if not w.startswith("@")]
-            if words:
-                by_op[words[0].split(".")[0]] += samples(r)
+            op = _opcode(r[src_col]) if src_col < len(r) else ""
+            if op:
+                by_op[op.split(".")[0]] += samples(r)
         out.append("")
         out.append("samples by opcode:")
         for op, v in sorted(by_op.items(), key=lambda kv: -kv[1])[:25]:
@@ -213,11 +227,6 @@ def read_listing(lines: Sequence[str]) -> list[Function]:
     return funcs
 
 
-def _opcode(text: str) -> str:
-    words = [w for w in text.split() if not w.startswith("@")]
-    return words[0] if words else ""
-
-
 def match_function(ex: Export, funcs: Sequence[Function],
                    min_agree: float = 0.95) -> tuple[Function, float] | None:
     """The listing's function whose instructions are the export's: the same count and the
@@ -261,20 +270,16 @@ def summarize_lines(ex: Export, func: Function, top: int = 40) -> str:
     s_col = ex.column(SAMPLES)
     e_col = ex.column("instructions executed")
     assert s_col is not None
-    stall_cols = [i for i, n in enumerate(ex.header)
-                  if n.lower().startswith("stall_") and "not issued" not in n.lower()]
+    stall_cols = ex.stall_columns()
     samples: dict[tuple[str, int] | None, float] = defaultdict(float)
     executed: dict[tuple[str, int] | None, float] = defaultdict(float)
     reasons: dict[tuple[str, int] | None, Counter[str]] = defaultdict(Counter)
 
-    def num(r: list[str], i: int | None) -> float:
-        return (_number(r[i]) if i is not None and i < len(r) else None) or 0.0
-
     for r, line in zip(ex.rows, func.lines, strict=True):
-        samples[line] += num(r, s_col)
-        executed[line] += num(r, e_col)
+        samples[line] += _value(r, s_col)
+        executed[line] += _value(r, e_col)
         for i in stall_cols:
-            reasons[line][ex.header[i][len("stall_"):]] += num(r, i)
+            reasons[line][ex.header[i][len("stall_"):]] += _value(r, i)
     total = sum(samples.values()) or 1.0
     cache: dict[str, list[str] | None] = {}
     out = [f"by source line ({func.name[:80]}; {len(samples)} lines; share, running share, "
