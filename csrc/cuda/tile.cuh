@@ -408,19 +408,18 @@ __device__ __forceinline__ void load_a(const scalar_t* __restrict__ x, const Row
   }
 }
 
-// Thread tid < kKeyChunk: the token of window position k0 + tid (-1 past n_keys) into
-// sTok[tid], its image (INT64_MIN for none) into sImg[tid] and its column in strip coordinates,
-// (u - a) mod n_theta, into sCol[tid] (kNoKeyCol for none); returns the token.
+// Thread tid < kKeyChunk: the image of the token of window position k0 + tid (INT64_MIN for
+// none) into sImg[tid] and its column in strip coordinates, (u - a) mod n_theta, into sCol[tid]
+// (kNoKeyCol for none); returns the token (-1 past n_keys).
 __device__ __forceinline__ int64_t stage_chunk_token(int tid, int64_t k0, int64_t n_keys,
                                                      const int64_t* __restrict__ order,
                                                      const int64_t* __restrict__ image_id,
                                                      const int64_t* __restrict__ cell,
                                                      const int64_t* begin, const int64_t* start,
-                                                     int64_t a, int64_t n_theta, int64_t* sTok,
-                                                     int64_t* sImg, int* sCol) {
+                                                     int64_t a, int64_t n_theta, int64_t* sImg,
+                                                     int* sCol) {
   const int64_t idx = k0 + tid;
   const int64_t s = idx < n_keys ? order[window_position(idx, begin, start)] : -1;
-  sTok[tid] = s;
   if (s >= 0) {
     const int col = strip_column(cell_column(cell[s], n_theta), a, n_theta);
     sImg[tid] = image_id[s];
@@ -446,18 +445,16 @@ struct SortedSide {
   const float* delta;   // (T, H) D[order[p]] (the dK/dV pass), else null
 };
 
-// Thread tid < kKeyChunk, sorted space: the sorted position of window key k0 + tid (-1 past
-// n_keys) into sTok[tid] (only its sign is read), its camera and strip column as
-// stage_chunk_token; returns the position.
+// Thread tid < kKeyChunk, sorted space: the camera and strip column of window key k0 + tid as
+// stage_chunk_token; returns its sorted position (-1 past n_keys).
 __device__ __forceinline__ int64_t stage_chunk_token_sorted(int tid, int64_t k0, int64_t n_keys,
                                                             const SortedSide& sd,
                                                             const int64_t* begin,
                                                             const int64_t* start, int64_t a,
-                                                            int64_t n_theta, int64_t* sTok,
-                                                            int64_t* sImg, int* sCol) {
+                                                            int64_t n_theta, int64_t* sImg,
+                                                            int* sCol) {
   const int64_t idx = k0 + tid;
   const int64_t p = idx < n_keys ? window_position(idx, begin, start) : -1;
-  sTok[tid] = p;
   if (p >= 0) {
     const int col = strip_column(sd.col[p], a, n_theta);
     sImg[tid] = sd.img[p];
@@ -474,25 +471,31 @@ __device__ __forceinline__ int64_t stage_chunk_token_sorted(int tid, int64_t k0,
 __device__ __forceinline__ int64_t stage_chunk_token_any(
     int tid, int64_t k0, int64_t n_keys, const SortedSide& sd, const int64_t* __restrict__ order,
     const int64_t* __restrict__ image_id, const int64_t* __restrict__ cell, const int64_t* begin,
-    const int64_t* start, int64_t a, int64_t n_theta, int64_t* sTok, int64_t* sImg, int* sCol) {
+    const int64_t* start, int64_t a, int64_t n_theta, int64_t* sImg, int* sCol) {
   return sd.img != nullptr
-             ? stage_chunk_token_sorted(tid, k0, n_keys, sd, begin, start, a, n_theta, sTok,
-                                        sImg, sCol)
+             ? stage_chunk_token_sorted(tid, k0, n_keys, sd, begin, start, a, n_theta, sImg,
+                                        sCol)
              : stage_chunk_token(tid, k0, n_keys, order, image_id, cell, begin, start, a,
-                                 n_theta, sTok, sImg, sCol);
+                                 n_theta, sImg, sCol);
 }
 
-// Vector vec (16 bytes) of head h0 + hh of row s (a token, or in sorted space a sorted
-// position) of y1 and y2 into key `key`'s place in the staged tiles sY1, sY2 (head-major,
-// stage_chunk_rows' layout), through cp.async; zeros where not ok (nothing read). The copy of
+// The element offset (s * H + h0) * C of head h0 of row s (a token, or in sorted space a sorted
+// position) of a (T, H, C) tensor: what the pipelined row stager adds a vector's place to.
+template <int C>
+__device__ __forceinline__ int64_t row_offset(int64_t s, int64_t H, int64_t h0) {
+  return (s * H + h0) * C;
+}
+
+// The 16-byte vector at element offset `base` of y1 and of y2 (head h0 + hh of a row, vector
+// vec) into key `key`'s place in the staged tiles sY1, sY2 (head-major, stage_chunk_rows'
+// layout), through cp.async; zeros where not ok (nothing read; base is not used). The copy of
 // both row stagers.
 template <typename scalar_t, int C>
 __device__ __forceinline__ void cp_async_row_vector(const scalar_t* __restrict__ y1,
-                                                    const scalar_t* __restrict__ y2, int64_t s,
-                                                    int64_t H, int64_t h0, int hh, int vec,
-                                                    int key, bool ok, scalar_t* sY1,
-                                                    scalar_t* sY2) {
-  const int64_t base = ok ? (s * H + h0 + hh) * C + vec * 8 : 0;
+                                                    const scalar_t* __restrict__ y2,
+                                                    int64_t base, int hh, int vec, int key,
+                                                    bool ok, scalar_t* sY1, scalar_t* sY2) {
+  if (!ok) base = 0;
   const int dst = hh * kHeadStride<C> + key * kLd<C> + vec * 8;
   cp_async_16(sY1 + dst, y1 + base, ok);
   cp_async_16(sY2 + dst, y2 + base, ok);
@@ -541,32 +544,34 @@ __device__ __forceinline__ void stage_chunk_rows_direct(int64_t k0, int64_t n_ke
     if (i >= VPK) break;
     const int hh = i / VPR;
     const int vec = i % VPR;
-    cp_async_row_vector<scalar_t, C>(y1, y2, s, H, h0, hh, vec, key, in_window && hh < n_heads,
-                                     sY1, sY2);
+    cp_async_row_vector<scalar_t, C>(y1, y2, (s * H + h0 + hh) * C + vec * 8, hh, vec, key,
+                                     in_window && hh < n_heads, sY1, sY2);
   }
 }
 
-// The whole block: for heads h0 .. h0 + n_heads - 1 (n_heads <= G), rows (s * H + h) * C of y1
-// and y2 of the chunk's tokens sTok into sY1 and sY2, head-major (G tiles kHeadStride<C>
-// apart, each [kKeyChunk][kLd<C>]), as 16-byte vectors; zeros past the window. One key's
-// heads are adjacent in memory, so a key's G * C elements load as one contiguous run. Through
+// The whole block: for heads h0 .. h0 + n_heads - 1 (n_heads <= G), the rows of y1 and y2 of
+// the chunk's keys into sY1 and sY2, head-major (G tiles kHeadStride<C> apart, each
+// [kKeyChunk][kLd<C>]), as 16-byte vectors; zeros past the window. sRow[key] is the key's
+// row_offset (head h0), staged with its token, or -1 past the window: each of a thread's
+// vectors adds its place to it (one 64-bit add; computing (s * H + h0 + hh) * C for every
+// vector took 10-11% of the 4x backward passes' ncu samples, 2026-12-23). One key's heads
+// are adjacent in memory, so a key's G * C elements load as one contiguous run. Through
 // cp.async, issued without waiting (the pipelined staging): the caller commits the group and
 // waits before its barrier.
 template <typename scalar_t, int C, int G, int kThreads>
-__device__ __forceinline__ void stage_chunk_rows(const int64_t* sTok,
+__device__ __forceinline__ void stage_chunk_rows(const int64_t* sRow,
                                                  const scalar_t* __restrict__ y1,
-                                                 const scalar_t* __restrict__ y2, int64_t H,
-                                                 int64_t h0, int n_heads, scalar_t* sY1,
-                                                 scalar_t* sY2) {
+                                                 const scalar_t* __restrict__ y2, int n_heads,
+                                                 scalar_t* sY1, scalar_t* sY2) {
   constexpr int VPR = C / 8;  // 16-byte vectors per row
   constexpr int VPK = G * VPR;  // per key
   for (int i = threadIdx.x; i < kKeyChunk * VPK; i += kThreads) {
     const int key = i / VPK;
     const int hh = (i % VPK) / VPR;
     const int vec = i % VPR;
-    const int64_t s = sTok[key];
-    cp_async_row_vector<scalar_t, C>(y1, y2, s, H, h0, hh, vec, key, s >= 0 && hh < n_heads,
-                                     sY1, sY2);
+    const int64_t row0 = sRow[key];
+    cp_async_row_vector<scalar_t, C>(y1, y2, row0 + (hh * C + vec * 8), hh, vec, key,
+                                     row0 >= 0 && hh < n_heads, sY1, sY2);
   }
 }
 

@@ -94,7 +94,7 @@ __global__ void __launch_bounds__(W * kWarpSize)
   extern __shared__ __align__(16) unsigned char tiled_smem[];
   scalar_t* const sY1 = reinterpret_cast<scalar_t*>(tiled_smem);
   scalar_t* const sY2 = sY1 + NR * G * kHeadTile;
-  __shared__ int64_t sTok[NB][kKeyChunk];
+  __shared__ int64_t sRow[NB][kKeyChunk];  // pipelined: the keys' row_offset (stage_chunk_rows)
   __shared__ __align__(kChunkAlign) int64_t sImg[NB][kKeyChunk];  // chunk_mask: aligned
   __shared__ __align__(kChunkAlign) int sCol[NB][kKeyChunk];
   __shared__ float sLse[NB][G][kKeyChunk];  // KV: lse of the chunk's queries (exp2 domain)
@@ -230,14 +230,15 @@ __global__ void __launch_bounds__(W * kWarpSize)
       }
     };
     // Thread tid < kKeyChunk: chunk k0's token tid into token buffer nb (its index in token
-    // space, its sorted position in sorted space), with (KV) lse and D indexed by it.
+    // space, its sorted position in sorted space): its camera and column, (PIPE) its rows'
+    // row_offset for stage_chunk_rows, (KV) lse and D indexed by it.
     const auto stage_tokens = [&](int64_t k0, int nb) {
       const bool sorted = sd.img != nullptr;  // block-uniform
       // s: the chunk token's index (token space) or sorted position (sorted space), and
       // lse / D indexed by it
       const int64_t s = stage_chunk_token_any(tid, k0, n_cols, sd, order, image_id, cell, sBegin,
-                                              sStart, w.a, g.n_theta, sTok[nb], sImg[nb],
-                                              sCol[nb]);
+                                              sStart, w.a, g.n_theta, sImg[nb], sCol[nb]);
+      if (PIPE) sRow[nb][tid] = s >= 0 ? row_offset<C>(s, H, h0) : -1;
       if (KV) {
         const float* const lse_c = sorted ? sd.lse : lse;
         const float* const delta_c = sorted ? sd.delta : delta;
@@ -261,8 +262,7 @@ __global__ void __launch_bounds__(W * kWarpSize)
           },
           [&](int nb, int buf) {
             stage_chunk_rows<scalar_t, C, G, W * kWarpSize>(
-                sTok[nb], y1, y2, H, h0, n_heads, sY1 + buf * G * kHeadTile,
-                sY2 + buf * G * kHeadTile);
+                sRow[nb], y1, y2, n_heads, sY1 + buf * G * kHeadTile, sY2 + buf * G * kHeadTile);
             cp_async_commit();
           },
           [&](int nb, int buf) {

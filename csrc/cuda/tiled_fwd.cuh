@@ -75,7 +75,7 @@ __global__ void __launch_bounds__(W * kWarpSize, tile_min_blocks(C, W))
   extern __shared__ __align__(16) unsigned char tiled_smem[];
   scalar_t* const sK = reinterpret_cast<scalar_t*>(tiled_smem);
   scalar_t* const sV = sK + NR * G * kHeadTile;
-  __shared__ int64_t sTok[NB][kKeyChunk];
+  __shared__ int64_t sRow[NB][kKeyChunk];  // pipelined: the keys' row_offset (stage_chunk_rows)
   __shared__ __align__(kChunkAlign) int64_t sImg[NB][kKeyChunk];  // chunk_mask: aligned
   __shared__ __align__(kChunkAlign) int sCol[NB][kKeyChunk];
   __shared__ int64_t sBegin[kMaxRanges];
@@ -201,14 +201,15 @@ __global__ void __launch_bounds__(W * kWarpSize, tile_min_blocks(C, W))
           n_chunks,
           [&](int64_t c, int nb) {
             if (tid < kKeyChunk) {
-              stage_chunk_token(tid, c * kKeyChunk, n_keys, order, image_id, cell, sBegin,
-                                sStart, w.a, g.n_theta, sTok[nb], sImg[nb], sCol[nb]);
+              const int64_t s = stage_chunk_token(tid, c * kKeyChunk, n_keys, order, image_id,
+                                                  cell, sBegin, sStart, w.a, g.n_theta, sImg[nb],
+                                                  sCol[nb]);
+              sRow[nb][tid] = s >= 0 ? row_offset<C>(s, H, h0) : -1;
             }
           },
           [&](int nb, int buf) {
             stage_chunk_rows<scalar_t, C, G, W * kWarpSize>(
-                sTok[nb], k, v, H, h0, n_heads, sK + buf * G * kHeadTile,
-                sV + buf * G * kHeadTile);
+                sRow[nb], k, v, n_heads, sK + buf * G * kHeadTile, sV + buf * G * kHeadTile);
             cp_async_commit();
           },
           [&](int nb, int buf) { consume(rows_k(buf), rows_v(buf), sCol[nb], sImg[nb]); });
@@ -225,7 +226,7 @@ __global__ void __launch_bounds__(W * kWarpSize, tile_min_blocks(C, W))
           [&](int64_t k0) {
             if (tid < kKeyChunk) {
               stage_chunk_token_any(tid, k0, n_keys, sd, order, image_id, cell, sBegin, sStart,
-                                    w.a, g.n_theta, sTok[0], sImg[0], sCol[0]);
+                                    w.a, g.n_theta, sImg[0], sCol[0]);
             }
           },
           [&] { consume(rows_k(0), rows_v(0), sCol[0], sImg[0]); });
