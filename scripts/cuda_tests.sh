@@ -10,10 +10,18 @@ test_ids() {
 # pending_ids FILE [-v]: the test ids on stdin that FILE lists (with -v: those it does not).
 # A line of FILE is a whole id, or a test function's id without parameters
 # (path::test_name), which stands for every parametrization of it; # starts a comment.
+# The listed ids come in FILE's order (a function's parametrizations in stdin's order), each
+# once; with -v, in stdin's order.
 pending_ids() {
     awk -v invert="${2:-}" '
-        NR == FNR { if ($0 != "" && $0 !~ /^#/) want[$0] = 1; next }
-        { base = $0; sub(/\[.*$/, "", base); hit = ($0 in want) || (base in want) }
-        (invert == "-v") != hit { print }
+        NR == FNR { if ($0 != "" && $0 !~ /^#/ && !($0 in want)) want[$0] = ++n
+                    next }
+        {
+            base = $0; sub(/\[.*$/, "", base)
+            hit = ($0 in want) ? want[$0] : ((base in want) ? want[base] : 0)
+            if (invert == "-v") { if (!hit) print; next }
+            if (hit && !($0 in seen)) { seen[$0] = 1; got[hit] = got[hit] $0 "\n" }
+        }
+        END { if (invert != "-v") for (i = 1; i <= n; ++i) printf "%s", got[i] }
     ' "$1" -
 }

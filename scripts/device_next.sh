@@ -209,10 +209,11 @@ if [ -n "$direct" ]; then  # the direct sizes
 fi
 
 # Every test id of $CUDA_TESTS (collected without the extension: the ids do not depend on it):
-# TESTS_FIRST the pending ones, TESTS the others (device_run.sh runs TESTS_FIRST in a pytest
-# of its own first: within one run pytest groups the tests by the rig fixture's parameter, so
-# pending ids given first on the command line would still run in rig order); TESTS the plain
-# paths when collecting fails.
+# TESTS_FIRST the pending ones, in the pending list's order, TESTS the others (device_run.sh
+# runs TESTS_FIRST in a pytest of its own first, with CROSSDEPTH_OPS_TEST_ORDER=args: without
+# it pytest groups the tests by the rig fixture's parameter, and on 2026-12-23 the slow 4x rig
+# ids listed last ran first and held the 60-140 s stages); TESTS the plain paths when
+# collecting fails.
 ids=$(test_ids $CUDA_TESTS)
 TESTS_FIRST=
 if [ -z "$ids" ]; then

@@ -65,19 +65,20 @@ deal_ids() {
 }
 # One pytest run over the ids $3 with a time limit of $2 s into $LOG/$1.log and $LOG/$1.xml,
 # its last line into the summary and its failures on stdout.
-run_tests() {
-    local name=$1 limit=$2 ids=$3 ptimeout=""
+run_tests() {  # NAME LIMIT IDS [ORDER]: ORDER=args runs IDS in their order (tests/conftest.py)
+    local name=$1 limit=$2 ids=$3 order=${4:-} ptimeout=""
     $PY -c "import pytest_timeout" 2>/dev/null && ptimeout="--timeout=120"
     # shellcheck disable=SC2086
-    timeout "$limit" $PY -m pytest -v --tb=short -p no:cacheprovider $ids $ptimeout \
+    CROSSDEPTH_OPS_TEST_ORDER=$order timeout "$limit" $PY -m pytest -v --tb=short \
+        -p no:cacheprovider $ids $ptimeout \
         --junitxml="$LOG/$name.xml" > "$LOG/$name.log" 2>&1
     summary "$name rc=$? $(tail -1 "$LOG/$name.log")"
     grep -E "(FAILED|ERROR)" "$LOG/$name.log" | grep -v "^FAILED\|^ERROR" | head -30
 }
 if has test; then
     t_end=$(( $(date +%s) + ${T_TEST:-400} ))
-    if [ -n "${TESTS_FIRST:-}" ]; then  # the pending tests, in a run of their own
-        run_tests tests_first "${T_TEST:-400}" "$TESTS_FIRST"
+    if [ -n "${TESTS_FIRST:-}" ]; then  # the pending tests, in a run of their own, in their order
+        run_tests tests_first "${T_TEST:-400}" "$TESTS_FIRST" args
         pack
     fi
     left=$(( t_end - $(date +%s) ))
