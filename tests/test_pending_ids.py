@@ -1,5 +1,7 @@
 """scripts/cuda_tests.sh's pending_ids: which collected test ids a pending list names (whole
-ids, or a test function's id for all its parametrizations), and the rest with -v."""
+ids, or a test function's id for all its parametrizations), in the list's order, and the rest
+with -v; and tests/conftest.py's CROSSDEPTH_OPS_TEST_ORDER=args, which runs them in that
+order (scripts/device_run.sh sets it for the pending ids)."""
 
 from __future__ import annotations
 
