@@ -16,6 +16,8 @@
 #include <cstdint>
 #include <type_traits>
 
+#include "fastdiv.h"
+
 namespace crossdepth_ops {
 namespace cuda {
 
@@ -87,12 +89,15 @@ __device__ __forceinline__ int64_t floor_mod(int64_t a, int64_t b) {
 }
 
 // Static description of the window: the grid's shape, the window radius r = (K_W-1)/2 and
-// the number of cells n_cells = n_frames * n_h * n_theta (offsets has n_cells + 1 entries).
+// the number of cells n_cells = n_frames * n_h * n_theta (offsets has n_cells + 1 entries);
+// theta and h divide by n_theta and n_h (fastdiv.h).
 struct WindowGeom {
   int64_t n_theta;
   int64_t n_h;
   int64_t r;
   int64_t n_cells;
+  FastDiv theta;
+  FastDiv h;
 };
 
 // A token takes part when its cell lies on the grid. The public layer cannot check cell
@@ -114,7 +119,8 @@ inline WindowGeom make_geom(int64_t n_theta, int64_t n_h, int64_t window,
   TORCH_CHECK(n_cells >= plane && n_cells % plane == 0,
               "offsets must have shape (n_frames * n_h * n_theta + 1,) with n_h * n_theta = ",
               plane, ", got ", offsets.sizes());
-  return WindowGeom{n_theta, n_h, (window - 1) / 2, n_cells};
+  return WindowGeom{n_theta, n_h, (window - 1) / 2, n_cells, make_fastdiv(n_theta),
+                    make_fastdiv(n_h)};
 }
 
 // The rows of the window of `cell` (on the grid), in canonical order: rows v' ascending,
@@ -151,8 +157,8 @@ struct WindowRows {
 
 __device__ __forceinline__ WindowRows window_rows(int64_t cell, const WindowGeom& g) {
   // cell = (f * n_h + v) * n_theta + u
-  const int64_t fv = div_nonneg(cell, g.n_theta);
-  const int64_t f = div_nonneg(fv, g.n_h);
+  const int64_t fv = div_nonneg(cell, g.theta);
+  const int64_t f = div_nonneg(fv, g.h);
   const int64_t v = fv - f * g.n_h;
   const int64_t u = cell - fv * g.n_theta;
   const int64_t d_hi = g.r < g.n_theta - g.r - 1 ? g.r : g.n_theta - g.r - 1;
@@ -186,9 +192,9 @@ __device__ __forceinline__ void for_each_window_range(int64_t cell, const Window
   for_each_row_range(window_rows(cell, g), offsets, fn);
 }
 
-// u of a cell on the grid (its column, cell mod n_theta), in 32-bit division where it fits.
-__device__ __forceinline__ int64_t cell_column(int64_t cell, int64_t n_theta) {
-  return cell - div_nonneg(cell, n_theta) * n_theta;
+// u of a cell on the grid (its column, cell mod n_theta), theta dividing by n_theta.
+__device__ __forceinline__ int64_t cell_column(int64_t cell, const FastDiv& theta) {
+  return cell - div_nonneg(cell, theta) * theta.d;
 }
 
 // Calls fn(s) for every candidate token s of a query with cell `cell` (on the grid) and camera

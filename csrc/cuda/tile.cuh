@@ -153,10 +153,10 @@ struct Strip {
   int n;
 };
 
-__device__ __forceinline__ Strip strip_of(int64_t b, int S, int64_t strips_per_row,
+__device__ __forceinline__ Strip strip_of(int64_t b, int S, const FastDiv& strips_per_row,
                                           const WindowGeom& g) {
   const int64_t row = div_nonneg(b, strips_per_row);
-  const int64_t u0 = (b - row * strips_per_row) * S;
+  const int64_t u0 = (b - row * strips_per_row.d) * S;
   const int64_t left = g.n_theta - u0;
   return Strip{row * g.n_theta + u0, static_cast<int>(left < S ? left : S)};
 }
@@ -416,12 +416,12 @@ __device__ __forceinline__ int64_t stage_chunk_token(int tid, int64_t k0, int64_
                                                      const int64_t* __restrict__ image_id,
                                                      const int64_t* __restrict__ cell,
                                                      const int64_t* begin, const int64_t* start,
-                                                     int64_t a, int64_t n_theta, int64_t* sImg,
-                                                     int* sCol) {
+                                                     int64_t a, const FastDiv& theta,
+                                                     int64_t* sImg, int* sCol) {
   const int64_t idx = k0 + tid;
   const int64_t s = idx < n_keys ? order[window_position(idx, begin, start)] : -1;
   if (s >= 0) {
-    const int col = strip_column(cell_column(cell[s], n_theta), a, n_theta);
+    const int col = strip_column(cell_column(cell[s], theta), a, theta.d);
     sImg[tid] = image_id[s];
     sCol[tid] = col;
   } else {
@@ -471,19 +471,20 @@ __device__ __forceinline__ int64_t stage_chunk_token_sorted(int tid, int64_t k0,
 __device__ __forceinline__ int64_t stage_chunk_token_any(
     int tid, int64_t k0, int64_t n_keys, const SortedSide& sd, const int64_t* __restrict__ order,
     const int64_t* __restrict__ image_id, const int64_t* __restrict__ cell, const int64_t* begin,
-    const int64_t* start, int64_t a, int64_t n_theta, int64_t* sImg, int* sCol) {
+    const int64_t* start, int64_t a, const FastDiv& theta, int64_t* sImg, int* sCol) {
   return sd.img != nullptr
-             ? stage_chunk_token_sorted(tid, k0, n_keys, sd, begin, start, a, n_theta, sImg,
+             ? stage_chunk_token_sorted(tid, k0, n_keys, sd, begin, start, a, theta.d, sImg,
                                         sCol)
              : stage_chunk_token(tid, k0, n_keys, order, image_id, cell, begin, start, a,
-                                 n_theta, sImg, sCol);
+                                 theta, sImg, sCol);
 }
 
 // The element offset (s * H + h0) * C of head h0 of row s (a token, or in sorted space a sorted
-// position) of a (T, H, C) tensor: what the pipelined row stager adds a vector's place to.
+// position) of a (T, H, C) tensor, or -1 for no row (s < 0, past the window): what the
+// pipelined token stagers put in sRow and the row stager adds a vector's place to.
 template <int C>
 __device__ __forceinline__ int64_t row_offset(int64_t s, int64_t H, int64_t h0) {
-  return (s * H + h0) * C;
+  return s >= 0 ? (s * H + h0) * C : -1;
 }
 
 // The 16-byte vector at element offset `base` of y1 and of y2 (head h0 + hh of a row, vector
@@ -504,7 +505,7 @@ __device__ __forceinline__ void cp_async_row_vector(const scalar_t* __restrict__
 // The whole block, the plain (unpipelined) staging: the rows of window keys k0 .. k0 + 63
 // into sY1 and sY2 as stage_chunk_rows lays them out, without a staged token: each thread
 // finds its key's sorted position p itself (one window_position a thread), reads the key's
-// token order[p] (in sorted space, order == nullptr: ys1, ys2 are gathered, row p) and issues
+// token order[p] (in sorted space, sd.img set: ys1, ys2 are gathered, row p) and issues
 // its 16-byte vectors through cp.async (zeros past the window); the caller commits the group
 // and waits before its barrier. So the rows need no barrier after the chunk's tokens are
 // staged, and their loads wait on one dependent load (order) instead of the token stager's
@@ -516,6 +517,7 @@ template <typename scalar_t, int C, int G, int kThreads>
 __device__ __forceinline__ void stage_chunk_rows_direct(int64_t k0, int64_t n_keys,
                                                         const int64_t* begin,
                                                         const int64_t* start,
+                                                        const SortedSide& sd,
                                                         const int64_t* __restrict__ order,
                                                         const scalar_t* __restrict__ y1,
                                                         const scalar_t* __restrict__ y2,
@@ -536,7 +538,7 @@ __device__ __forceinline__ void stage_chunk_rows_direct(int64_t k0, int64_t n_ke
   int64_t s = 0;
   if (in_window) {
     const int64_t p = window_position(idx, begin, start);
-    s = order != nullptr ? order[p] : p;
+    s = sd.img != nullptr ? p : order[p];
   }
 #pragma unroll
   for (int j = 0; j < (VPK + TPK - 1) / TPK; ++j) {
@@ -977,7 +979,7 @@ inline int tiled_heads_per_block(int64_t T, int64_t H, int64_t C, int64_t n_cell
 // warps per block, for the tiled forward or the backward passes (`kernel`: W differs).
 struct TiledLayout {
   int strip;
-  int64_t strips_per_row;
+  FastDiv strips_per_row;  // .d the strips per row
   int64_t n_strips;
   int heads;
   int warps;
@@ -994,8 +996,8 @@ inline TiledLayout tiled_layout(int64_t T, int64_t H, int64_t C, const WindowGeo
   // S = 1 with 4 too (4 warps allow fewer tokens per strip, and a forced or clamped S is the
   // same for both), so only W and then G change.
   if (forced == 0 && l.strip == 1) l.warps = 4;
-  l.strips_per_row = (g.n_theta + l.strip - 1) / l.strip;
-  l.n_strips = g.n_cells / g.n_theta * l.strips_per_row;
+  l.strips_per_row = make_fastdiv((g.n_theta + l.strip - 1) / l.strip);
+  l.n_strips = g.n_cells / g.n_theta * l.strips_per_row.d;
   l.pipe = tiled_pipelined(kernel, l.strip);
   l.heads = tiled_heads_per_block(T, H, C, g.n_cells, l.strip, l.warps, l.pipe, kernel);
   return l;

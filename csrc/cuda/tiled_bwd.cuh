@@ -76,7 +76,7 @@ __global__ void __launch_bounds__(W * kWarpSize)
                                const int64_t* __restrict__ image_id,
                                const int64_t* __restrict__ order,
                                const int64_t* __restrict__ offsets, int64_t T, int64_t H,
-                               WindowGeom g, int strip, int64_t strips_per_row,
+                               WindowGeom g, int strip, FastDiv strips_per_row,
                                int64_t n_strips, SortedSide sd, bool exclude_same_image,
                                float scale,
                                scalar_t* __restrict__ g1, scalar_t* __restrict__ g2) {
@@ -237,8 +237,8 @@ __global__ void __launch_bounds__(W * kWarpSize)
       // s: the chunk token's index (token space) or sorted position (sorted space), and
       // lse / D indexed by it
       const int64_t s = stage_chunk_token_any(tid, k0, n_cols, sd, order, image_id, cell, sBegin,
-                                              sStart, w.a, g.n_theta, sImg[nb], sCol[nb]);
-      if (PIPE) sRow[nb][tid] = s >= 0 ? row_offset<C>(s, H, h0) : -1;
+                                              sStart, w.a, g.theta, sImg[nb], sCol[nb]);
+      if (PIPE) sRow[nb][tid] = row_offset<C>(s, H, h0);
       if (KV) {
         const float* const lse_c = sorted ? sd.lse : lse;
         const float* const delta_c = sorted ? sd.delta : delta;
@@ -274,8 +274,7 @@ __global__ void __launch_bounds__(W * kWarpSize)
           n_cols,
           [&](int64_t k0) {
             stage_chunk_rows_direct<scalar_t, C, G, W * kWarpSize>(
-                k0, n_cols, sBegin, sStart, sd.img != nullptr ? nullptr : order, y1, y2, H, h0,
-                n_heads, sY1, sY2);
+                k0, n_cols, sBegin, sStart, sd, order, y1, y2, H, h0, n_heads, sY1, sY2);
           },
           [&](int64_t k0) {
             if (tid < kKeyChunk) stage_tokens(k0, 0);

@@ -58,7 +58,7 @@ __global__ void __launch_bounds__(W * kWarpSize, tile_min_blocks(C, W))
                                const int64_t* __restrict__ image_id,
                                const int64_t* __restrict__ order,
                                const int64_t* __restrict__ offsets, int64_t T, int64_t H,
-                               WindowGeom g, int strip, int64_t strips_per_row,
+                               WindowGeom g, int strip, FastDiv strips_per_row,
                                int64_t n_strips, SortedSide sd, bool exclude_same_image,
                                float scale_log2, scalar_t* __restrict__ out,
                                float* __restrict__ lse) {
@@ -202,9 +202,9 @@ __global__ void __launch_bounds__(W * kWarpSize, tile_min_blocks(C, W))
           [&](int64_t c, int nb) {
             if (tid < kKeyChunk) {
               const int64_t s = stage_chunk_token(tid, c * kKeyChunk, n_keys, order, image_id,
-                                                  cell, sBegin, sStart, w.a, g.n_theta, sImg[nb],
+                                                  cell, sBegin, sStart, w.a, g.theta, sImg[nb],
                                                   sCol[nb]);
-              sRow[nb][tid] = s >= 0 ? row_offset<C>(s, H, h0) : -1;
+              sRow[nb][tid] = row_offset<C>(s, H, h0);
             }
           },
           [&](int nb, int buf) {
@@ -220,13 +220,12 @@ __global__ void __launch_bounds__(W * kWarpSize, tile_min_blocks(C, W))
           n_keys,
           [&](int64_t k0) {
             stage_chunk_rows_direct<scalar_t, C, G, W * kWarpSize>(
-                k0, n_keys, sBegin, sStart, sd.img != nullptr ? nullptr : order, k, v, H, h0,
-                n_heads, sK, sV);
+                k0, n_keys, sBegin, sStart, sd, order, k, v, H, h0, n_heads, sK, sV);
           },
           [&](int64_t k0) {
             if (tid < kKeyChunk) {
               stage_chunk_token_any(tid, k0, n_keys, sd, order, image_id, cell, sBegin, sStart,
-                                    w.a, g.n_theta, sImg[0], sCol[0]);
+                                    w.a, g.theta, sImg[0], sCol[0]);
             }
           },
           [&] { consume(rows_k(0), rows_v(0), sCol[0], sImg[0]); });

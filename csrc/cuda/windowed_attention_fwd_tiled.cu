@@ -50,16 +50,17 @@ using namespace tile;
 __global__ void sorted_gather_kernel(const uint4* __restrict__ y1, const uint4* __restrict__ y2,
                                      const int64_t* __restrict__ order,
                                      const int64_t* __restrict__ image_id,
-                                     const int64_t* __restrict__ cell, int64_t n_theta,
+                                     const int64_t* __restrict__ cell, FastDiv theta,
                                      const float* __restrict__ lse,
                                      const float* __restrict__ delta, int64_t T, int64_t H,
-                                     int64_t vpr, uint4* __restrict__ ys1,
+                                     FastDiv vpr_div, uint4* __restrict__ ys1,
                                      uint4* __restrict__ ys2, int64_t* __restrict__ img,
                                      int* __restrict__ col, float* __restrict__ lse_s,
                                      float* __restrict__ delta_s) {
   const int64_t i = static_cast<int64_t>(blockIdx.x) * blockDim.x + threadIdx.x;
+  const int64_t vpr = vpr_div.d;
   if (i >= T * vpr) return;
-  const int64_t p = div_nonneg(i, vpr);
+  const int64_t p = div_nonneg(i, vpr_div);
   const int64_t vec = i - p * vpr;
   const int64_t s = order[p];
   ys1[p * vpr + vec] = y1[s * vpr + vec];
@@ -67,7 +68,7 @@ __global__ void sorted_gather_kernel(const uint4* __restrict__ y1, const uint4* 
   if (vec == 0 && img != nullptr) {
     const int64_t c = cell[s];
     img[p] = image_id[s];
-    col[p] = c >= 0 ? static_cast<int>(cell_column(c, n_theta)) : 0;
+    col[p] = c >= 0 ? static_cast<int>(cell_column(c, theta)) : 0;
   }
   if (lse_s != nullptr) {
     for (int64_t j = vec; j < H; j += vpr) {
@@ -94,8 +95,8 @@ void sorted_gather(const at::Tensor& y1, const at::Tensor& y2, const at::Tensor&
                          at::cuda::getCurrentCUDAStream()>>>(
       reinterpret_cast<const uint4*>(y1.data_ptr()), reinterpret_cast<const uint4*>(y2.data_ptr()),
       order.data_ptr<int64_t>(), image_id.data_ptr<int64_t>(), cell.data_ptr<int64_t>(),
-      n_theta, lse.defined() ? lse.data_ptr<float>() : nullptr,
-      delta.defined() ? delta.data_ptr<float>() : nullptr, T, H, vpr,
+      make_fastdiv(n_theta), lse.defined() ? lse.data_ptr<float>() : nullptr,
+      delta.defined() ? delta.data_ptr<float>() : nullptr, T, H, make_fastdiv(vpr),
       reinterpret_cast<uint4*>(ys1.data_ptr()), reinterpret_cast<uint4*>(ys2.data_ptr()),
       img.defined() ? img.data_ptr<int64_t>() : nullptr,
       col.defined() ? col.data_ptr<int>() : nullptr,
