@@ -54,6 +54,9 @@
 # PATCHES (space-separated patch files under scripts/patches/, the ones waiting for a GPU) are
 # applied to this copy of the tree first (scripts/apply_patches.sh), so the build, the test
 # ids and the pending list are the patched tree's (on the device its copy; locally, yours).
+# Under PATCHES even a warm machine builds everything (the device's copy puts the unpatched
+# files back and the patch rewrites them, newer than every object: 2026-12-23 23:43, tiny's
+# 125 s build ran out), so pick a size whose T_BUILD is a cold build's (pending, goals-1M).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 . scripts/cuda_tests.sh
