@@ -56,7 +56,7 @@
 # ids and the pending list are the patched tree's (on the device its copy; locally, yours).
 # Under PATCHES even a warm machine builds everything (the device's copy puts the unpatched
 # files back and the patch rewrites them, newer than every object: 2026-12-23 23:43, tiny's
-# 125 s build ran out), so pick a size whose T_BUILD is a cold build's (pending, goals-1M).
+# 125 s build ran out), so pick one of the sizes above whose T_BUILD is 160 s or more.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 . scripts/cuda_tests.sh

@@ -19,6 +19,12 @@ IDS = ["tests/a.py::t[paper-1]", "tests/a.py::t[4x-2]", "tests/a.py::u", "tests/
        "tests/b.py::t[paper-1]"]
 
 
+# pending_ids is a bash function of awk
+needs_bash_awk = pytest.mark.skipif(
+    shutil.which("bash") is None or shutil.which("awk") is None, reason="needs bash and awk"
+)
+
+
 def _select(tmp_path: Path, listing: str, *flag: str) -> list[str]:
     pending = tmp_path / "pending.txt"
     pending.write_text(listing)
@@ -28,8 +34,7 @@ def _select(tmp_path: Path, listing: str, *flag: str) -> list[str]:
     return r.stdout.split()
 
 
-@pytest.mark.skipif(shutil.which("bash") is None or shutil.which("awk") is None,
-                    reason="needs bash and awk")
+@needs_bash_awk
 def test_function_ids_stand_for_their_parametrizations(tmp_path):
     listing = "# a comment\ntests/a.py::t\n\ntests/a.py::u\ntests/b.py::t[paper-1]\n"
     chosen = _select(tmp_path, listing)
@@ -41,9 +46,7 @@ def test_function_ids_stand_for_their_parametrizations(tmp_path):
     assert _select(tmp_path, "tests/a.py::t[4x-2]\n") == ["tests/a.py::t[4x-2]"]
 
 
-@pytest.mark.skipif(
-    shutil.which("bash") is None or shutil.which("awk") is None, reason="needs bash and awk"
-)
+@needs_bash_awk
 def test_listed_ids_come_in_the_lists_order(tmp_path):
     # b's id listed first, then t's function, then u: that order, each id once (t[4x-2] is
     # listed whole as well), whatever order the collected ids come in
