@@ -48,7 +48,8 @@
 # call (refused as too little time and still charged: at 359 s left, 2026-12-22, a refusal cost 180
 # s). A failed start costs about 180 s (H100, then H200), so one failing from under 540 s ends the
 # session's device time. benchmarks/notes_cuda.md records each call and its cost.
-# Builds take 112-162 s now (16 jobs, 2026-12-22/23): the sizes whose T_BUILD is below 160 s
+# Builds take 100-162 s (16 jobs, 2026-12-22/24), but one H200 host took 223 s for the two
+# tiled backward objects alone (2026-12-24 00:48): the sizes whose T_BUILD is below 160 s
 # (all but all-tests-4x, goals, goals-1M, pending, profile-4x-source and tiled-verify) may stop
 # in the build; raise it there.
 # PATCHES (space-separated patch files under scripts/patches/, the ones waiting for a GPU) are
