@@ -1,6 +1,6 @@
 """Camera geometry helpers: from per-token depth to the rig-frame points the grid bins.
 
-Conventions (SPEC.md "Tokens"):
+Conventions (docs/spec.md "Tokens"):
 
 - camera frame: OpenCV, x right, y down, z forward; depth is the z coordinate (z-depth);
 - ego (rig) frame: x forward, y left, z up, metres;

@@ -75,6 +75,14 @@ def a3(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
     return delta_accuracy(pred, gt, 3)
 
 
+def _median(x: torch.Tensor) -> torch.Tensor:
+    """Median of a non-empty 1-D tensor: the mean of the two middle values for an even count,
+    as numpy's (torch.median returns the lower one)."""
+    s = x.sort().values
+    n = s.numel()
+    return (s[(n - 1) // 2] + s[n // 2]) / 2
+
+
 _METRICS = {
     "abs_rel": abs_rel,
     "sq_rel": sq_rel,
@@ -117,7 +125,8 @@ def compute_depth_metrics(
             left out.
         min_depth, max_depth: evaluation range (``EVAL_RANGES``: DDAD 0-200, nuScenes 0-80).
         median_scaling: scale each image's prediction by median(gt) / median(pred) over its
-            valid pixels first (for scale-ambiguous models).
+            valid pixels first (for scale-ambiguous models); an even count's median is the
+            mean of its two middle values, as numpy's.
         mask: optional (..., H, W) bool, further pixels to keep (e.g. self-occlusion masks).
 
     Returns:
@@ -143,7 +152,7 @@ def compute_depth_metrics(
             continue
         p, g = p[m], g[m]
         if median_scaling:
-            p = p * (g.median() / p.median())
+            p = p * (_median(g) / _median(p))
         p = p.clamp(max(min_depth, _MIN_PRED), max_depth)
         for name, fn in _METRICS.items():
             totals[name] += fn(p, g).item()

@@ -1,4 +1,4 @@
-"""Synthetic surround-view rigs: the standard benchmark inputs of SPEC.md section 5.
+"""Synthetic surround-view rigs: the standard benchmark inputs of docs/spec.md section 5.
 
 A rig is six cameras around a vehicle (yaw 0, +-55, +-110 and 180 degrees; horizontal FOV
 about 70 degrees, the back camera about 110; mounted about 1.5 m high and about 1 m from the
@@ -15,8 +15,16 @@ Cameras are ordered around the ring, counter-clockwise seen from above: front, f
 back-left, back, back-right, front-right, so cameras n and (n + 1) % 6 are neighbours and
 overlap.
 
+``make_rig(..., yaw_offset_deg=a)`` turns the whole rig (camera yaws and mounting positions)
+by a degrees about the vertical axis. The default rigs put the theta = +-pi seam of the
+cylinder grid inside the back camera alone, where the default rule (other images only) finds
+no pair across it; a yaw offset of 45 degrees puts the seam inside the overlap of the
+back-left and back cameras, so that thousands of candidate pairs cross it at 2x and 4x and
+a rig-based test sees the angular wrap.
+
 Ego frame: x forward, y left, z up, ground at z = 0. ``SyntheticRig.points`` are relative to
-the rig origin (the centroid of the camera centres, ``geometry.rig_origin``), as SPEC.md asks.
+the rig origin (the centroid of the camera centres, ``geometry.rig_origin``), as docs/spec.md
+("Tokens") asks.
 """
 
 from __future__ import annotations
@@ -31,7 +39,7 @@ from .geometry import camera_rays, lift_depth, rig_origin, token_intrinsics
 
 __all__ = ["CONFIGS", "LAYOUTS", "SyntheticRig", "make_rig"]
 
-#: tokens per image (Hp, Wp) of the standard configurations (SPEC.md section 5).
+#: tokens per image (Hp, Wp) of the standard configurations (docs/spec.md section 5).
 CONFIGS: dict[str, tuple[int, int]] = {
     "paper": (24, 40),
     "2x": (48, 80),
@@ -130,6 +138,7 @@ class SyntheticRig:
         patch: token size in pixels.
         layout: the rig's name in ``LAYOUTS``.
         config: the configuration's name in ``CONFIGS``.
+        yaw_offset_deg: how far the whole rig is turned about the vertical axis, degrees.
     """
 
     points: torch.Tensor
@@ -140,6 +149,7 @@ class SyntheticRig:
     patch: int = 16
     layout: str = "ddad"
     config: str = "paper"
+    yaw_offset_deg: float = 0.0
 
     @property
     def n_frames(self) -> int:
@@ -154,7 +164,7 @@ class SyntheticRig:
         return self.depth.numel()
 
     def packed(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Token-major form of SPEC.md "Tokens", token order (b, n, i, j).
+        """Token-major form of docs/spec.md "Tokens", token order (b, n, i, j).
 
         Returns:
             points (T, 3) float32, image_id (T,) int64 (= n), frame_id (T,) int64 (= b), with
@@ -175,6 +185,14 @@ class SyntheticRig:
             intrinsics=self.intrinsics.to(device),
             cam_to_ego=self.cam_to_ego.to(device),
         )
+
+
+def _turned(cam: _Camera, degrees: float) -> _Camera:
+    """``cam`` with the rig turned by ``degrees`` counter-clockwise about the vertical axis."""
+    a = math.radians(degrees)  # 0 gives back the same floats: cos 0 = 1, sin 0 = 0 exactly
+    x, y, z = cam.position
+    position = (x * math.cos(a) - y * math.sin(a), x * math.sin(a) + y * math.cos(a), z)
+    return dataclasses.replace(cam, yaw=cam.yaw + degrees, position=position)
 
 
 def _cam_to_ego(cam: _Camera) -> torch.Tensor:
@@ -408,6 +426,7 @@ def make_rig(
     *,
     patch: int = 16,
     max_depth: float = 80.0,
+    yaw_offset_deg: float = 0.0,
 ) -> SyntheticRig:
     """Ray-cast a batch of synthetic surround-view frames.
 
@@ -422,6 +441,10 @@ def make_rig(
         device: where the rig is computed and returned (default: CPU).
         patch: token size in pixels; image_size = (Hp * patch, Wp * patch).
         max_depth: cap on the z-depth, metres (rays that would run further report it).
+        yaw_offset_deg: turn the whole rig (camera yaws and mounting positions) by this many
+            degrees counter-clockwise about the vertical axis; the scenes stay where they
+            are. 45 puts the theta = +-pi seam of the cylinder grid inside the overlap of the
+            back-left and back cameras (0, the default, keeps it inside the back camera).
 
     Returns:
         A ``SyntheticRig`` with B = n_frames, N = 6 cameras, float32 tensors on ``device``.
@@ -437,13 +460,17 @@ def make_rig(
         raise ValueError(f"seed must be a non-negative int, got {seed!r}")
     if not max_depth > 0:
         raise ValueError(f"max_depth must be positive, got {max_depth!r}")
+    is_number = isinstance(yaw_offset_deg, (int, float)) and not isinstance(yaw_offset_deg, bool)
+    if not (is_number and math.isfinite(yaw_offset_deg)):
+        raise ValueError(f"yaw_offset_deg must be a finite number, got {yaw_offset_deg!r}")
     device = torch.device("cpu") if device is None else torch.device(device)
 
     hp, wp = CONFIGS[config]
     height, width = hp * patch, wp * patch
     rig = LAYOUTS[layout]
-    cam_to_ego64 = torch.stack([_cam_to_ego(c) for c in rig.cameras])
-    intrinsics64 = torch.stack([_intrinsics(c, rig, height, width) for c in rig.cameras])
+    cameras = [_turned(c, float(yaw_offset_deg)) for c in rig.cameras]
+    cam_to_ego64 = torch.stack([_cam_to_ego(c) for c in cameras])
+    intrinsics64 = torch.stack([_intrinsics(c, rig, height, width) for c in cameras])
     cam_to_ego = cam_to_ego64.float().to(device)
     intrinsics = intrinsics64.float().to(device)
 
@@ -459,7 +486,7 @@ def make_rig(
     t = _ray_cast(cam_to_ego64[:, :3, 3].tolist(), rays_ego, wall, boxes.tolist(), footprints)
     depth = (t * rays_cam[None, ..., 2]).clamp_max(max_depth).contiguous()
 
-    n = len(rig.cameras)
+    n = len(cameras)
     intrinsics = intrinsics.expand(n_frames, n, 3, 3).contiguous()
     cam_to_ego = cam_to_ego.expand(n_frames, n, 4, 4).contiguous()
     points = lift_depth(depth, intrinsics, cam_to_ego, patch, origin=rig_origin(cam_to_ego))
@@ -472,4 +499,5 @@ def make_rig(
         patch=patch,
         layout=layout,
         config=config,
+        yaw_offset_deg=float(yaw_offset_deg),
     )

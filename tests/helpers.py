@@ -1,7 +1,13 @@
-"""Test helpers: grids from hand-picked cells and a brute-force statement of SPEC.md.
+"""Test helpers: grids from hand-picked cells and oracles that share no code with a backend.
 
-The brute-force functions loop over token pairs in Python, straight from the definitions
-of SPEC.md section 3 and 4, sharing no code with any backend.
+The oracles are plain Python (or float64 torch on explicit lists), straight from the
+definitions of docs/spec.md sections 3 and 4:
+
+- ``brute_candidates`` loops over every token pair (small T only);
+- ``window_oracle`` visits each token's window cell by cell through a dict of cells, fast
+  enough for the 2x rigs (it is itself checked against ``brute_candidates``);
+- ``dense_attention`` / ``dense_reference`` attend in float64 under a dense (T, T) pair
+  mask, ``list_attention`` under explicit candidate lists (large T).
 """
 
 from __future__ import annotations
@@ -88,16 +94,111 @@ def brute_candidates(grid: CylinderGrid) -> list[list[int]]:
     return result
 
 
-def dense_reference(
-    q: Tensor, k: Tensor, v: Tensor, grid: CylinderGrid, scale: float | None = None
-) -> tuple[Tensor, Tensor]:
-    """Float64 attention with a dense (T, T) mask from brute_candidates (small T only)."""
-    n = q.shape[0]
-    scale = q.shape[-1] ** -0.5 if scale is None else scale
+def window_oracle(
+    cell: list[int] | Tensor,
+    image_id: list[int] | Tensor,
+    *,
+    n_theta: int,
+    n_h: int,
+    window: int,
+    exclude_same_image: bool = True,
+) -> list[list[int]]:
+    """Candidates of every token in canonical order, cell by cell from the definition.
+
+    A dict maps each cell to its tokens in ascending token index (the sorted order within a
+    cell); each query visits rows v - r..v + r on the grid, then d = -r..r, skipping a column
+    it has already visited. Needs no grid, bucket order or backend.
+
+    Args:
+        cell: (T,) cells (f * n_h + v) * n_theta + u, -1 for invalid tokens.
+        image_id: (T,) camera of each token.
+
+    Returns:
+        T lists of token indices.
+    """
+    cell = [int(c) for c in (cell.tolist() if isinstance(cell, Tensor) else cell)]
+    img = [int(i) for i in (image_id.tolist() if isinstance(image_id, Tensor) else image_id)]
+    r = (window - 1) // 2
+    members: dict[int, list[int]] = {}
+    for t, c in enumerate(cell):
+        if c >= 0:
+            members.setdefault(c, []).append(t)
+    result = []
+    for t, c in enumerate(cell):
+        found: list[int] = []
+        if c >= 0:
+            f, v, u = c // (n_h * n_theta), (c // n_theta) % n_h, c % n_theta
+            for row in range(max(0, v - r), min(n_h - 1, v + r) + 1):
+                seen: set[int] = set()
+                for d in range(-r, r + 1):
+                    col = (u + d) % n_theta
+                    if col in seen:
+                        continue
+                    seen.add(col)
+                    for s in members.get((f * n_h + row) * n_theta + col, ()):
+                        if not (exclude_same_image and img[s] == img[t]):
+                            found.append(s)
+        result.append(found)
+    return result
+
+
+def grid_oracle(grid: CylinderGrid) -> list[list[int]]:
+    """``window_oracle`` on a grid's cells, images and settings."""
+    return window_oracle(
+        grid.cell,
+        grid.image_id,
+        n_theta=grid.n_theta,
+        n_h=grid.n_h,
+        window=grid.window,
+        exclude_same_image=grid.exclude_same_image,
+    )
+
+
+def seam_crossing_pairs(grid: CylinderGrid) -> int:
+    """Number of (query, candidate) pairs whose window offset crosses theta = +-pi.
+
+    Both tokens of such a pair lie within r columns of the seam, so the oracle runs on those
+    tokens alone (cheap at 4x): a pair crosses when its columns differ by more than r.
+    Meaningful for n_theta > 2r (narrower grids wrap everywhere).
+    """
+    r = (grid.window - 1) // 2
+    u = grid.cell % grid.n_theta
+    band = torch.nonzero((grid.cell >= 0) & ((u < r) | (u >= grid.n_theta - r)))[:, 0]
+    lists = window_oracle(
+        grid.cell[band],
+        grid.image_id[band],
+        n_theta=grid.n_theta,
+        n_h=grid.n_h,
+        window=grid.window,
+        exclude_same_image=grid.exclude_same_image,
+    )
+    cols = u[band].tolist()
+    return sum(abs(cols[t] - cols[s]) > r for t, cands in enumerate(lists) for s in cands)
+
+
+def candidate_mask(lists: list[list[int]]) -> Tensor:
+    """(T, T) bool pair mask of candidate lists: mask[t, s] when s is a candidate of t."""
+    n = len(lists)
     mask = torch.zeros(n, n, dtype=torch.bool)
-    for t, cands in enumerate(brute_candidates(grid)):
+    for t, cands in enumerate(lists):
         mask[t, cands] = True
-    qd, kd, vd = (x.detach().double().cpu() for x in (q, k, v))
+    return mask
+
+
+def dense_attention(
+    q: Tensor, k: Tensor, v: Tensor, mask: Tensor, scale: float | None = None
+) -> tuple[Tensor, Tensor]:
+    """Float64 attention under a dense pair mask, differentiable in q, k and v.
+
+    Args:
+        q, k, v: (T, H, C); mask: (T, T) bool, mask[t, s] when s is a candidate of t.
+
+    Returns:
+        out (T, H, C) float64 (0 for queries without candidates) and lse (T, H) float64
+        (-inf there).
+    """
+    scale = q.shape[-1] ** -0.5 if scale is None else scale
+    qd, kd, vd = (x.double().cpu() for x in (q, k, v))
     s = torch.einsum("thc,shc->hts", qd, kd) * scale
     s = s.masked_fill(~mask, -math.inf)
     lse = torch.logsumexp(s, dim=-1)  # (H, T)
@@ -105,6 +206,44 @@ def dense_reference(
     p = torch.where(mask, p, 0.0)
     out = torch.einsum("hts,shc->thc", p, vd)
     return out, lse.T.contiguous()
+
+
+def dense_reference(
+    q: Tensor, k: Tensor, v: Tensor, grid: CylinderGrid, scale: float | None = None
+) -> tuple[Tensor, Tensor]:
+    """Float64 attention with a dense (T, T) mask from brute_candidates (small T only)."""
+    mask = candidate_mask(brute_candidates(grid))
+    return dense_attention(q.detach(), k.detach(), v.detach(), mask, scale)
+
+
+def list_attention(
+    q: Tensor, k: Tensor, v: Tensor, lists: list[list[int]], scale: float | None = None
+) -> tuple[Tensor, Tensor]:
+    """Float64 attention over explicit candidate lists (e.g. ``window_oracle``'s), padded to
+    the longest list; differentiable in q, k and v, for T too large for a dense mask.
+
+    Args:
+        q, k, v: (T, H, C); lists: T lists of candidate token indices.
+
+    Returns:
+        out (T, H, C) and lse (T, H) float64, as ``dense_attention``.
+    """
+    n = len(lists)
+    scale = q.shape[-1] ** -0.5 if scale is None else scale
+    width = max((len(c) for c in lists), default=0)
+    index = torch.zeros(n, width, dtype=torch.int64)
+    mask = torch.zeros(n, width, dtype=torch.bool)
+    for t, cands in enumerate(lists):
+        index[t, : len(cands)] = torch.tensor(cands, dtype=torch.int64)
+        mask[t, : len(cands)] = True
+    qd, kd, vd = (x.double().cpu() for x in (q, k, v))
+    s = torch.einsum("thc,tmhc->thm", qd, kd[index]) * scale
+    s = s.masked_fill(~mask[:, None, :], -math.inf)
+    lse = torch.logsumexp(s, dim=-1)  # (T, H)
+    finite = torch.isfinite(lse)
+    p = torch.where(mask[:, None, :], torch.exp(s - torch.where(finite, lse, 0.0)[..., None]), 0.0)
+    out = torch.einsum("thm,tmhc->thc", p, vd[index])
+    return out, lse
 
 
 def assert_rel_close(
@@ -166,7 +305,7 @@ def random_rig_grid(
 
 
 def random_small_problem(seed: int) -> dict:
-    """A small random problem with odd grid shapes, all inside SPEC.md's domain: 0 to 300
+    """A small random problem with odd grid shapes, all inside docs/spec.md's domain: 0 to 300
     tokens, 1 to 360 columns (windows wider than the grid included), 1 to 128 rows, windows 1
     to 9, up to 3 frames, NaN/Inf/on-axis points, tokens masked by ``valid``, one or several
     images, and now and then a fixed h_range (n_frames, 2), as the kernel functions take it.
@@ -200,3 +339,61 @@ def random_small_problem(seed: int) -> dict:
         "head_dim": pick([1, 3, 8]),
         "h_range": fixed,
     }
+
+
+#: The shape families the fast backends are tested on, at sizes a Python oracle handles:
+#: id -> (tokens, n_theta, n_h, window, n_frames). Windows 7-31, one column, one row, several
+#: frames, rows clipped at both ends, and grids no wider than the window (n_theta <= 2r,
+#: where each cell is visited once).
+SHAPE_FAMILIES: dict[str, tuple[int, int, int, int, int]] = {
+    "w7": (300, 16, 6, 7, 1),
+    "w7-2frames": (300, 9, 2, 7, 2),
+    "w21-clipped-rows": (300, 48, 12, 21, 1),
+    "w31": (400, 64, 32, 31, 1),
+    "w31-narrow": (300, 20, 40, 31, 1),
+    "w1": (200, 5, 2, 1, 1),
+    "n_theta1": (200, 1, 3, 3, 1),
+    "n_theta1-n_h1": (150, 1, 1, 5, 1),
+    "n_h1": (250, 9, 1, 3, 1),
+    "n_theta3-w5": (200, 3, 2, 5, 1),
+    "n_theta2-3frames": (150, 2, 1, 3, 3),
+    "3frames": (300, 13, 3, 3, 3),
+}
+
+
+def dense_cell_grid(
+    n: int,
+    n_theta: int,
+    n_h: int,
+    window: int,
+    n_frames: int,
+    *,
+    seed: int,
+    n_images: int = 3,
+    exclude_same_image: bool = True,
+    backend: str = "torch",
+) -> CylinderGrid:
+    """A grid of random cells over every frame, about 5% of the tokens invalid."""
+    g = torch.Generator().manual_seed(seed)
+    cell = torch.randint(0, n_frames * n_theta * n_h, (n,), generator=g)
+    cell[torch.rand(n, generator=g) < 0.05] = -1
+    image_id = torch.randint(0, n_images, (n,), generator=g)
+    return grid_from_cells(
+        cell,
+        image_id,
+        n_theta=n_theta,
+        n_h=n_h,
+        window=window,
+        n_frames=n_frames,
+        exclude_same_image=exclude_same_image,
+        backend=backend,
+    )
+
+
+def lists_to_csr(lists: list[list[int]]) -> tuple[Tensor, Tensor]:
+    """Candidate lists -> (nbr_offsets (T + 1,), nbr_index (nnz,)) int64, as window_neighbors."""
+    counts = torch.tensor([len(c) for c in lists], dtype=torch.int64)
+    offsets = torch.zeros(len(lists) + 1, dtype=torch.int64)
+    offsets[1:] = torch.cumsum(counts, 0)
+    index = torch.tensor([s for c in lists for s in c], dtype=torch.int64)
+    return offsets, index

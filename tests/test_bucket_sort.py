@@ -1,4 +1,4 @@
-"""bucket_sort: stable order, CSR offsets, max occupancy (SPEC.md section 2)."""
+"""bucket_sort: stable order, CSR offsets, max occupancy (docs/spec.md section 2)."""
 
 from __future__ import annotations
 

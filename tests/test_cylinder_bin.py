@@ -1,16 +1,55 @@
-"""cylinder_bin: hand-worked cells, h ranges, invalid tokens, frames (SPEC.md section 1)."""
+"""cylinder_bin: hand-worked cells, h ranges, invalid tokens, frames (docs/spec.md section 1)."""
 
 from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
 import crossdepth_ops as cdo
+from crossdepth_ops.rigs import make_rig
 
 NAN = float("nan")
 INF = float("inf")
+
+# A token may land on either side of a bin edge only this close to it (relative to the
+# coordinate): docs/spec.md's 1e-5 covers float32 atan2 differing by an ulp between
+# libraries; float64 ulps are 2^29 times finer, and a float32 constant (pi rounded to float32
+# moves u by 5e-6 of a bin at n_theta = 360) must not hide inside the allowance.
+EDGE_TOL = {torch.float32: 1e-5, torch.float64: 1e-12}
+
+
+def _near_edge(x: np.ndarray, dtype: torch.dtype) -> np.ndarray:
+    """Where a continuous grid coordinate lies within EDGE_TOL (relative) of an integer."""
+    return np.abs(x - np.round(x)) <= EDGE_TOL[dtype] * np.maximum(np.abs(x), 1.0)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_tokens_just_either_side_of_every_edge(cpu_backend, dtype):
+    """Tokens delta of a bin from every column edge (wrap included) and every row edge:
+    float64 resolves delta = 1e-6 bin, where a float32 pi would already move u by 5e-6."""
+    n_theta, n_h = 360, 128
+    delta = 1e-6 if dtype == torch.float64 else 1e-3
+    k = torch.arange(n_theta, dtype=torch.float64).repeat_interleave(2)
+    side = torch.tensor([-1.0, 1.0], dtype=torch.float64).repeat(n_theta)
+    theta = (k + side * delta) * (2 * math.pi / n_theta) - math.pi
+    # Rows: rho = 1 and a fixed h range [0, 1], so h = z and v_cont = 128 z.
+    j = torch.arange(1, n_h, dtype=torch.float64).repeat_interleave(2)
+    side_v = torch.tensor([-1.0, 1.0], dtype=torch.float64).repeat(n_h - 1)
+    z = torch.cat([torch.full_like(theta, 0.5 / n_h), (j + side_v * delta) / n_h])
+    theta = torch.cat([theta, torch.full_like(j, 0.5 * 2 * math.pi / n_theta - math.pi)])
+    pts = torch.stack([torch.cos(theta), torch.sin(theta), z], dim=1).to(dtype)
+    cell, _ = cdo.cylinder_bin(
+        pts, n_theta=n_theta, n_h=n_h, h_range=torch.tensor([0.0, 1.0]), backend=cpu_backend
+    )
+    m = 2 * n_theta
+    want_u = torch.remainder(k.long() - (side < 0).long(), n_theta)
+    assert torch.equal(cell[:m] % n_theta, want_u)
+    assert (cell[:m] // n_theta == 0).all()
+    assert (cell[m:] % n_theta == 0).all()
+    assert torch.equal(cell[m:] // n_theta, j.long() - (side_v < 0).long())
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
@@ -111,25 +150,57 @@ def test_half_points_are_binned_in_float32(cpu_backend):
     assert torch.equal(cell, ref)
 
 
+def _formula_cells(
+    pts: torch.Tensor, frame_id: torch.Tensor, n_frames: int, n_theta: int, n_h: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """docs/spec.md section 1 in numpy float64 (every token valid): cells, the per-frame h
+    range, and where a token lies so close to a bin edge that either side is allowed."""
+    p = pts.double().numpy()
+    f = frame_id.numpy()
+    theta = np.arctan2(p[:, 1], p[:, 0])
+    h = p[:, 2] / np.sqrt(p[:, 0] * p[:, 0] + p[:, 1] * p[:, 1])
+    h_range = np.array([[h[f == b].min(), h[f == b].max()] for b in range(n_frames)])
+    lo, hi = h_range[f, 0], h_range[f, 1]
+    u_cont = (theta + np.pi) * (n_theta / (2 * np.pi))
+    v_cont = (h - lo) / (hi - lo) * n_h
+    u = np.floor(u_cont).astype(np.int64) % n_theta
+    v = np.clip(np.floor(v_cont).astype(np.int64), 0, n_h - 1)
+    near = _near_edge(u_cont, pts.dtype) | _near_edge(v_cont, pts.dtype)
+    return (f * n_h + v) * n_theta + u, h_range, near
+
+
 def test_matches_formula_on_random_points(cpu_backend):
     g = torch.Generator().manual_seed(3)
     pts = torch.randn(5000, 3, generator=g, dtype=torch.float64) * 7
     n_theta, n_h = 360, 128
     cell, h_range = cdo.cylinder_bin(pts, n_theta=n_theta, n_h=n_h, backend=cpu_backend)
-    theta = torch.atan2(pts[:, 1], pts[:, 0])
-    h = pts[:, 2] / pts[:, :2].norm(dim=1)
-    assert torch.equal(h_range[0], torch.stack([h.min(), h.max()]))
-    u_cont = (theta + math.pi) * n_theta / (2 * math.pi)
-    v_cont = (h - h.min()) / (h.max() - h.min()) * n_h
-    u = torch.floor(u_cont).long() % n_theta
-    v = torch.floor(v_cont).long().clamp(0, n_h - 1)
-    expect = v * n_theta + u
-    # A token may fall on either side of a bin edge only within 1e-5 (relative) of it.
-    near_edge = ((u_cont - u_cont.round()).abs() <= 1e-5 * u_cont.abs().clamp(min=1)) | (
-        (v_cont - v_cont.round()).abs() <= 1e-5 * v_cont.abs().clamp(min=1)
+    expect, want_range, near = _formula_cells(
+        pts, torch.zeros(5000, dtype=torch.int64), 1, n_theta, n_h
     )
-    assert torch.equal(cell[~near_edge], expect[~near_edge])
+    assert np.array_equal(h_range.numpy(), want_range)
+    assert np.array_equal(cell.numpy()[~near], expect[~near])
     assert (cell >= 0).all()
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_yawed_rig_matches_formula(cpu_backend, dtype):
+    """Two 2x frames of the rig turned by 45 degrees, whose theta = +-pi seam lies inside the
+    overlap of two cameras: every token's cell as the formula gives it."""
+    rig = make_rig("2x", 2, seed=0, yaw_offset_deg=45.0)
+    points, image_id, frame_id = rig.packed()
+    pts = points.to(dtype)
+    n_theta, n_h = 360, 128
+    cell, h_range = cdo.cylinder_bin(
+        pts, frame_id=frame_id, n_frames=2, n_theta=n_theta, n_h=n_h, backend=cpu_backend
+    )
+    expect, want_range, near = _formula_cells(pts, frame_id, 2, n_theta, n_h)
+    np.testing.assert_allclose(h_range.double().numpy(), want_range, rtol=EDGE_TOL[dtype])
+    assert near.mean() < 0.01  # the allowance forgives few tokens (none in float64)
+    assert np.array_equal(cell.numpy()[~near], expect[~near])
+    # Both sides of the seam hold tokens of two cameras.
+    u = cell % n_theta
+    for col in (0, n_theta - 1):
+        assert image_id[u == col].unique().numel() >= 2
 
 
 def test_deterministic(cpu_backend):
@@ -152,14 +223,23 @@ def extreme_h_cases() -> list[tuple[torch.Tensor, torch.Tensor | None, list[int]
     return [
         # h = 3e38 / 1e-5 overflows float32 to +inf: span = inf, v = (h - h_min) / inf is 0
         # for finite h and NaN for the infinite one, which lands in row 0.
-        (torch.tensor([[1e-5, 0.0, 3e38], [1.0, 0.0, 0.5], [0.0, 1.0, -0.5]], dtype=f32),
-         None, [0, 0, 0]),
+        (
+            torch.tensor([[1e-5, 0.0, 3e38], [1.0, 0.0, 0.5], [0.0, 1.0, -0.5]], dtype=f32),
+            None,
+            [0, 0, 0],
+        ),
         # A given range far below/above the tokens: v overflows int64 before the clamp.
-        (torch.tensor([[1.0, 0.0, 1e10], [1.0, 0.0, -1e10], [1.0, 0.0, 3e-12]], dtype=f64),
-         torch.tensor([0.0, 1e-11], dtype=f64), [7, 0, 2]),
+        (
+            torch.tensor([[1.0, 0.0, 1e10], [1.0, 0.0, -1e10], [1.0, 0.0, 3e-12]], dtype=f64),
+            torch.tensor([0.0, 1e-11], dtype=f64),
+            [7, 0, 2],
+        ),
         # A NaN in a given range: no comparison holds, the tokens land in row 0.
-        (torch.tensor([[1.0, 0.0, 0.3], [0.0, 1.0, 0.7]], dtype=f64),
-         torch.tensor([NAN, 1.0], dtype=f64), [0, 0]),
+        (
+            torch.tensor([[1.0, 0.0, 0.3], [0.0, 1.0, 0.7]], dtype=f64),
+            torch.tensor([NAN, 1.0], dtype=f64),
+            [0, 0],
+        ),
     ]
 
 
@@ -183,12 +263,26 @@ def test_reference_sqrt_is_correctly_rounded(dtype):
     info = torch.finfo(dtype)
     one = torch.ones((), dtype=dtype)
     special = torch.tensor(
-        [0.0, -0.0, 1.0, 4.0, math.inf, -1.0, math.nan, info.tiny, info.tiny / 8, info.max,
-         info.eps, 2.0**-60, 2.0**60],
+        [
+            0.0,
+            -0.0,
+            1.0,
+            4.0,
+            math.inf,
+            -1.0,
+            math.nan,
+            info.tiny,
+            info.tiny / 8,
+            info.max,
+            info.eps,
+            2.0**-60,
+            2.0**60,
+        ],
         dtype=dtype,
     )
-    near_one = torch.cat([torch.nextafter(one, one * 2).reshape(1),
-                          torch.nextafter(one, one * 0).reshape(1)])
+    near_one = torch.cat(
+        [torch.nextafter(one, one * 2).reshape(1), torch.nextafter(one, one * 0).reshape(1)]
+    )
     g = torch.Generator().manual_seed(0)
     # sums of two squares (rho^2 of the binning) and values spread over the whole exponent
     # range, subnormals included (float64: the rescaled branches below 2^-900 and above 2^900)

@@ -46,6 +46,61 @@ def test_depth_metrics_hand_worked() -> None:
     assert delta_accuracy(torch.tensor([1.5]), torch.tensor([1.0]), 2).item() == 1.0
 
 
+def test_depth_metrics_tell_the_formulas_apart() -> None:
+    # gt != 1 and errors of different sizes: sq_rel divides by gt (not gt^2), rmse takes the
+    # root of the mean (not the mean of roots).
+    pred = torch.tensor([[[3.0, 8.0]]], dtype=torch.float64)
+    gt = torch.tensor([[[2.0, 5.0]]], dtype=torch.float64)
+    m = compute_depth_metrics(pred, gt)
+    assert m["abs_rel"] == pytest.approx((1 / 2 + 3 / 5) / 2)
+    assert m["sq_rel"] == pytest.approx((1 / 2 + 9 / 5) / 2)
+    assert m["rmse"] == pytest.approx(math.sqrt((1 + 9) / 2))
+    assert m["rmse_log"] == pytest.approx(math.sqrt((math.log(1.5) ** 2 + math.log(1.6) ** 2) / 2))
+    # max(pred / gt, gt / pred) = 1.1, 1.4, 1.8, 2.5: one ratio below 1.25, one between each
+    # pair of thresholds (1.25, 1.5625, 1.953125), one above all three.
+    pred = torch.tensor([[[2.2, 5.6, 9.0, 4.0]]], dtype=torch.float64)
+    gt = torch.tensor([[[2.0, 4.0, 5.0, 10.0]]], dtype=torch.float64)
+    m = compute_depth_metrics(pred, gt)
+    assert (m["a1"], m["a2"], m["a3"]) == pytest.approx((0.25, 0.5, 0.75))
+
+
+def test_median_scaling_is_the_ratio_of_medians() -> None:
+    # A prediction that is not proportional to gt: the median ratio 4 / 3 differs from the
+    # mean ratio 6.2 / 11.4. Scaled: (8/3, 8/3, 4, 40/3, 160/3), relative errors
+    # (5/3, 1/3, 0, 2/3, 7/3), mean 1.
+    gt = torch.tensor([[[1.0, 2.0, 4.0, 8.0, 16.0]]], dtype=torch.float64)
+    pred = torch.tensor([[[2.0, 2.0, 3.0, 10.0, 40.0]]], dtype=torch.float64)
+    m = compute_depth_metrics(pred, gt, median_scaling=True)
+    assert m["abs_rel"] == pytest.approx(1.0)
+    assert m["rmse"] == pytest.approx(
+        math.sqrt(
+            ((8 / 3 - 1) ** 2 + (8 / 3 - 2) ** 2 + 0 + (40 / 3 - 8) ** 2 + (160 / 3 - 16) ** 2) / 5
+        )
+    )
+    # An even count: the median is the mean of the two middle values (3 and 3.5 here, as
+    # numpy's), not the lower one; scale 6/7 gives relative errors (1, 2, 1, 8) / 7.
+    gt = torch.tensor([[[1.0, 2.0, 4.0, 8.0]]], dtype=torch.float64)
+    pred = torch.tensor([[[1.0, 3.0, 4.0, 20.0]]], dtype=torch.float64)
+    m = compute_depth_metrics(pred, gt, median_scaling=True)
+    assert m["abs_rel"] == pytest.approx(3 / 7)
+    # Per image: two images with their own ratios (2 and 1/2) are both scaled exactly.
+    gt = torch.tensor([[[1.0, 2.0, 3.0]], [[4.0, 5.0, 6.0]]], dtype=torch.float64)
+    pred = gt * torch.tensor([2.0, 0.5], dtype=torch.float64).view(2, 1, 1)
+    assert compute_depth_metrics(pred, gt, median_scaling=True)["abs_rel"] == pytest.approx(
+        0.0, abs=1e-12
+    )
+
+
+def test_min_and_max_depth_filter_gt_and_clamp_pred() -> None:
+    # (min, max) = (1, 10), both exclusive for gt: only gt 3 and 5 count. The predictions
+    # there, 0.2 and 20, are clamped to 1 and 10: relative errors 2/3 and 1.
+    gt = torch.tensor([[[0.5, 1.0, 3.0, 10.0, 12.0, 5.0]]], dtype=torch.float64)
+    pred = torch.tensor([[[7.0, 7.0, 0.2, 7.0, 7.0, 20.0]]], dtype=torch.float64)
+    m = compute_depth_metrics(pred, gt, min_depth=1.0, max_depth=10.0)
+    assert m["abs_rel"] == pytest.approx((2 / 3 + 1) / 2)
+    assert m["rmse"] == pytest.approx(math.sqrt((4 + 25) / 2))
+
+
 def test_range_mask_clamp_and_per_image_mean() -> None:
     # Image 0: pixels with gt 0 (no return) and 300 m (beyond DDAD's 200 m) are left out;
     # the 250 m prediction is clamped to 200 m. Image 1: one pixel, abs_rel 1.
@@ -100,8 +155,54 @@ def test_depth_consistency_same_pose_hand_worked() -> None:
     assert out["mean_abs"] == pytest.approx(4.0 * s)
     assert out["rmse"] == pytest.approx(s * math.sqrt((1 + 64 + 9 + 16) / 4))
     assert out["mean_abs_per_camera"] == pytest.approx([4.0 * s, 4.0 * s])
+    assert out["rmse_per_camera"] == pytest.approx([s * math.sqrt(90 / 4)] * 2)
     # The default ring of N = 2 is the same pair.
     assert depth_consistency(pred, ref, intr, c2e)["mean_abs"] == pytest.approx(4.0 * s)
+
+
+def _same_pose_pair(b: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Intrinsics and poses (B, 2, ...) of two identical 2x2 cameras (f = 2, centred)."""
+    k = _intrinsics(2.0, 1.0, 1.0)
+    pose = _pose(_FORWARD, (0, 0, 0))
+    return torch.stack([k, k]).expand(b, 2, 3, 3), torch.stack([pose, pose]).expand(b, 2, 4, 4)
+
+
+def test_depth_consistency_pools_frames_of_a_batch() -> None:
+    # Frame 0 as in the hand-worked test (e = (-1, 8, -3, -4) s); frame 1 agrees exactly
+    # (e = 0), so only the second frame's own images may be compared with each other.
+    intr, c2e = _same_pose_pair(2)
+    ref = torch.full((2, 2, 2, 2), 10.0, dtype=torch.float64)
+    pred = torch.tensor(
+        [
+            [[[10.0, 20.0], [10.0, 10.0]], [[11.0, 12.0], [13.0, 14.0]]],
+            [[[30.0, 31.0], [32.0, 33.0]], [[30.0, 31.0], [32.0, 33.0]]],
+        ],
+        dtype=torch.float64,
+    )
+    out = depth_consistency(pred, ref, intr, c2e)
+    s = math.sqrt(1.125)
+    assert out["count_per_camera"] == [8, 8]
+    assert out["mean_abs"] == pytest.approx(2.0 * s)
+    assert out["rmse"] == pytest.approx(s * math.sqrt(2 * 90 / 16))
+    assert out["rmse_per_camera"] == pytest.approx([s * math.sqrt(90 / 8)] * 2)
+
+
+def test_depth_consistency_reference_range() -> None:
+    # The reference depth of camera 0's pixel (0, 0) is 50 m, outside max_depth = 40 m (and
+    # 0.5 m at pixel (1, 1) of camera 1 lies below min_depth = 1 m): their pairs are
+    # skipped. Camera 0 keeps e = (8, -3, -4) s, camera 1 e = (1, -8, 3) s.
+    intr, c2e = _same_pose_pair(1)
+    ref = torch.full((1, 2, 2, 2), 10.0, dtype=torch.float64)
+    ref[0, 0, 0, 0] = 50.0
+    ref[0, 1, 1, 1] = 0.5
+    pred = torch.tensor([[[[10.0, 20.0], [10.0, 10.0]], [[11.0, 12.0], [13.0, 14.0]]]])
+    out = depth_consistency(pred.double(), ref, intr, c2e, min_depth=1.0, max_depth=40.0)
+    s = math.sqrt(1.125)
+    assert out["count_per_camera"] == [3, 3]
+    assert out["mean_abs_per_camera"] == pytest.approx([5.0 * s, 4.0 * s])
+    assert out["rmse_per_camera"] == pytest.approx([s * math.sqrt(89 / 3), s * math.sqrt(74 / 3)])
+    assert out["mean_abs"] == pytest.approx(4.5 * s)
+    assert out["rmse"] == pytest.approx(s * math.sqrt((89 + 74) / 6))
 
 
 def test_depth_consistency_baseline_and_visibility() -> None:

@@ -13,8 +13,10 @@ from crossdepth_ops.models import (
     LoRALinear,
     VisionTransformer,
     crossdepth,
+    dpt,
     vit_s16,
 )
+from crossdepth_ops.nn import CameraRayEmbedding
 from crossdepth_ops.rigs import make_rig
 
 N_CAMS = 6
@@ -109,33 +111,114 @@ def test_crossdepth_shapes(b: int, h: int, w: int) -> None:
     assert out.grid.n_tokens == b * N_CAMS * (h // 16) * (w // 16)
     assert out.grid.n_frames == b
     assert (out.depth > 0).all() and (out.depth <= 80.0).all()
-    torch.testing.assert_close(net(images, k, t), out.depth)
+
+    # Without return_all pass 1 runs without autograd (its activations are not kept); with
+    # it, the pass-1 depth is differentiable.
+    tracked: list[bool] = []
+    net.decoder.register_forward_hook(lambda m, a, o: tracked.append(o.requires_grad))
+    net(images, k, t)
+    net(images, k, t, return_all=True)
+    assert tracked == [False, True, True, True]
 
 
-def test_gradients_reach_every_trainable_parameter() -> None:
-    net = _tiny_net()
+class _SmoothFunctional:
+    """torch.nn.functional with softplus for relu: central differences of a relu network
+    straddle a kink somewhere in its 10^5 activations; a smooth stand-in keeps them exact
+    to about 1e-7 while the wiring the gradients take stays the same."""
+
+    relu = staticmethod(F.softplus)
+
+    def __getattr__(self, name: str):
+        return getattr(F, name)
+
+
+def _check_directional_derivatives(
+    net: CrossDepthNet, loss_fn, names: list[str], eps: float = 1e-5
+) -> None:
+    """<grad, d> of each named parameter against central differences of the loss along a
+    random direction d (float64 net)."""
+    params = dict(net.named_parameters())
+    net.zero_grad()
+    loss_fn().backward()
+    g = torch.Generator().manual_seed(0)
+    for name in names:
+        p = params[name]
+        d = torch.randn(p.shape, generator=g, dtype=p.dtype)
+        analytic = (p.grad * d).sum().item()
+        with torch.no_grad():
+            p.add_(eps * d)
+            plus = loss_fn().item()
+            p.sub_(2 * eps * d)
+            minus = loss_fn().item()
+            p.add_(eps * d)
+        numeric = (plus - minus) / (2 * eps)
+        assert analytic == pytest.approx(numeric, rel=1e-5, abs=1e-12), name
+
+
+def test_gradients_match_finite_differences(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(dpt, "F", _SmoothFunctional())
+    torch.manual_seed(0)
+    net = _tiny_net().double()
     images, k, t = _inputs(1, 48, 80)
-    net(images, k, t).log().mean().backward()
+    images = images.double()
+
+    def loss() -> torch.Tensor:
+        return net(images, k, t).log().mean()
+
+    loss().backward()
     for name, p in net.named_parameters():
-        assert p.grad is not None and p.grad.abs().sum() > 0, name
+        assert p.grad is not None, name
+    # One parameter of each part: encoder (through pass 2 only), decoder (both passes share
+    # it, pass 1 without autograd), ray fusion, and the cross-image attention's projections
+    # (through windowed_attention's backward).
+    names = [
+        "encoder.patch_embed.proj.weight",
+        "encoder.blocks.1.attn.qkv.weight",
+        "decoder.projects.0.weight",
+        "decoder.head.conv3.weight",
+        "fusion.0.conv.weight",
+        "fusion.3.conv.bias",
+        "attention.0.qkv.weight",
+        "attention.3.proj.weight",
+    ]
+    _check_directional_derivatives(net, loss, names)
 
 
-def test_frozen_encoder_with_lora() -> None:
-    net = _tiny_net(lora_rank=2, freeze_encoder=True)
+def test_frozen_encoder_with_lora(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(dpt, "F", _SmoothFunctional())
+    torch.manual_seed(0)
+    net = _tiny_net(lora_rank=2, freeze_encoder=True).double()
     images, k, t = _inputs(1, 48, 80)
-    net(images, k, t).log().mean().backward()
+    images = images.double()
+
+    def loss() -> torch.Tensor:
+        return net(images, k, t).log().mean()
+
+    loss().backward()
     for name, p in net.named_parameters():
         if name.startswith("encoder.") and ".lora_" not in name:
             assert not p.requires_grad and p.grad is None, name
-        elif name.endswith("lora_a"):
-            # B = 0 at init makes A's first gradient exactly 0; it must still be tracked.
-            assert p.grad is not None, name
         else:
-            assert p.grad is not None and p.grad.abs().sum() > 0, name
-    frozen = _tiny_net(freeze_encoder=True)
+            assert p.requires_grad and p.grad is not None, name
+    # B = 0 at init: A's gradient is exactly 0 (the loss does not depend on A yet), B's is not.
+    assert net.encoder.blocks[0].attn.qkv.lora_a.grad.abs().max() == 0
+    _check_directional_derivatives(
+        net,
+        loss,
+        [
+            "encoder.blocks.0.attn.qkv.lora_b",
+            "encoder.blocks.1.attn.qkv.lora_b",
+            "fusion.1.conv.weight",
+        ],
+    )
+    # Without LoRA nothing of the encoder trains (it runs without autograd); the rest does.
+    frozen = _tiny_net(freeze_encoder=True).double()
     assert not any(p.requires_grad for p in frozen.encoder.parameters())
-    frozen(images, k, t).mean().backward()
-    assert frozen.decoder.head["conv3"].weight.grad is not None
+    _check_directional_derivatives(
+        frozen,
+        lambda: frozen(images, k, t).mean(),
+        ["decoder.head.conv3.weight", "attention.1.qkv.weight"],
+    )
 
 
 def test_second_pass_grid_comes_from_first_pass_depth(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -167,6 +250,70 @@ def test_second_pass_grid_comes_from_first_pass_depth(monkeypatch: pytest.Monkey
     changed = net(images, k, t)
     torch.testing.assert_close(seen[1], lift_depth(torch.full_like(token_depth, 4.0), k, t, 16))
     assert (changed - out.depth).abs().max() > 1e-4
+
+
+def test_two_pass_wiring_with_fixed_weights() -> None:
+    """What the forward claims, seen through hooks: ImageNet-normalised images into the
+    encoder; pass 1 decodes the encoder's layers; pass 2 fuses each layer with the ray
+    embedding of the given cameras, attends on the fused layer over the pass-1 grid, adds the
+    attention residually and decodes that; pass 2 differs from pass 1."""
+    torch.manual_seed(0)
+    net = _tiny_net()
+    images, k, t = _inputs(1, 48, 80)
+    seen: dict[str, list] = {"enc_in": [], "enc_out": [], "fusion": [], "attn": [], "dec": []}
+    net.encoder.register_forward_pre_hook(lambda m, a: seen["enc_in"].append(a[0]))
+    net.encoder.register_forward_hook(lambda m, a, o: seen["enc_out"].append(o))
+    net.decoder.register_forward_pre_hook(lambda m, a: seen["dec"].append(a[0]))
+    for f in net.fusion:
+        f.register_forward_hook(lambda m, a, o: seen["fusion"].append((a, o)))
+    for a_ in net.attention:
+        a_.register_forward_hook(lambda m, a, o: seen["attn"].append((a, o)))
+    out = net(images, k, t, return_all=True)
+
+    mean = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
+    std = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
+    torch.testing.assert_close(seen["enc_in"][0], (images.flatten(0, 1) - mean) / std)
+    layers = seen["enc_out"][0]
+    assert len(seen["dec"]) == 2 and seen["dec"][0] is layers
+    emb = CameraRayEmbedding(4)(k, 3, 5, 16)
+    assert len(seen["fusion"]) == len(seen["attn"]) == 4
+    for i, ((f_args, fused), (a_args, attended)) in enumerate(
+        zip(seen["fusion"], seen["attn"], strict=True)
+    ):
+        assert torch.equal(f_args[0], layers[i].unflatten(0, (1, N_CAMS)))
+        torch.testing.assert_close(f_args[1], emb)
+        assert a_args[0] is fused and a_args[1] is out.grid
+        assert torch.equal(seen["dec"][1][i], (fused + attended).flatten(0, 1))
+    assert (out.depth - out.prelim_depth).abs().max() > 1e-2
+
+    # normalize_images=False hands the images to the encoder as they are.
+    seen["enc_in"].clear()
+    net.normalize_images = False
+    net(images, k, t)
+    assert torch.equal(seen["enc_in"][0], images.flatten(0, 1))
+
+
+def test_second_pass_depends_on_fusion_embedding_and_attention(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Zeroing the ray embedding, the fusion output or the attention output each changes the
+    final depth (and leaves the pass-1 depth as it was)."""
+    torch.manual_seed(0)
+    net = _tiny_net()
+    images, k, t = _inputs(1, 48, 80)
+    base = net(images, k, t, return_all=True)
+
+    for part in ("ray_embedding", "fusion", "attention"):
+        with monkeypatch.context() as m:
+            modules = getattr(net, part)
+            for module in modules if isinstance(modules, torch.nn.ModuleList) else [modules]:
+                real = module.forward
+                m.setattr(
+                    module, "forward", lambda *a, real=real, **kw: torch.zeros_like(real(*a, **kw))
+                )
+            out = net(images, k, t, return_all=True)
+        torch.testing.assert_close(out.prelim_depth, base.prelim_depth)
+        assert (out.depth - base.depth).abs().max() > 1e-3, part
 
 
 def test_training_steps_lower_supervised_loss() -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 
 import pytest
@@ -11,37 +12,37 @@ import crossdepth_ops as cdo
 from crossdepth_ops.nn import CameraRayEmbedding, CAMFusion, CrossImageAttention
 from crossdepth_ops.rigs import make_rig
 
+from .helpers import brute_candidates, rel_err, seam_crossing_pairs
+
 GRID = {"n_theta": 36, "n_h": 8, "window": 3}
 
 
 def _rig_points(b: int = 2) -> torch.Tensor:
-    """(B, 6, 3, 5) token points of a synthetic rig, subsampled for speed."""
-    rig = make_rig("paper", n_frames=b, seed=1)
+    """(B, 6, 3, 5) token points of a synthetic rig, subsampled for speed. The rig is turned
+    by 45 degrees, so that candidate pairs cross the theta = +-pi seam of the grid."""
+    rig = make_rig("paper", n_frames=b, seed=1, yaw_offset_deg=45.0)
     return rig.points[:, :, ::8, ::8].contiguous()
 
 
 def _reference(
     module: CrossImageAttention, x: torch.Tensor, grid: cdo.CylinderGrid
 ) -> torch.Tensor:
-    """Token-by-token attention over the explicit neighbour lists, packing by hand."""
+    """Token-by-token attention over the brute-force candidate lists, packing by hand."""
     b, n, f, hp, wp = x.shape
     index = [
         (bi, ni, i, j) for bi in range(b) for ni in range(n) for i in range(hp) for j in range(wp)
     ]
     tokens = torch.stack([x[bi, ni, :, i, j] for bi, ni, i, j in index])  # (T, F)
     q, k, v = module.qkv(tokens).view(len(index), 3, module.num_heads, -1).unbind(1)
-    nbr_offsets, nbr_index = cdo.window_neighbors(grid, backend="torch")
+    lists = brute_candidates(grid)
     attn = torch.zeros_like(q)
     for t in range(len(index)):
-        cand = nbr_index[nbr_offsets[t] : nbr_offsets[t + 1]]
+        cand = torch.tensor(lists[t], dtype=torch.int64)
         if cand.numel():
             s = torch.einsum("hc,jhc->hj", q[t], k[cand]) / math.sqrt(module.head_dim)
             attn[t] = torch.einsum("hj,jhc->hc", s.softmax(-1), v[cand])
     out = module.proj(attn.reshape(len(index), f))
-    ref = torch.empty_like(x)
-    for t, (bi, ni, i, j) in enumerate(index):
-        ref[bi, ni, :, i, j] = out[t]
-    return ref
+    return out.view(b, n, hp, wp, f).permute(0, 1, 4, 2, 3)  # index runs over (b, n, i, j)
 
 
 def test_cross_image_attention_matches_token_reference() -> None:
@@ -50,6 +51,7 @@ def test_cross_image_attention_matches_token_reference() -> None:
     module = CrossImageAttention(16, num_heads=4, backend="torch", **GRID).double()
     x = torch.randn(2, 6, 16, 3, 5, dtype=torch.float64)
     grid = cdo.build_grid(points.double(), None, backend="torch", **GRID)
+    assert seam_crossing_pairs(grid) > 0
     out = module(x, grid=grid)
     assert out.shape == x.shape and out.is_contiguous()
     ref = _reference(module, x, grid)
@@ -57,21 +59,33 @@ def test_cross_image_attention_matches_token_reference() -> None:
     # The same grid built by the module from the points.
     torch.testing.assert_close(module(x, points=points.double()), out, rtol=0, atol=0)
     # Queries without candidates output proj.bias (their attention is 0).
-    nbr_offsets, _ = cdo.window_neighbors(grid, backend="torch")
-    empty = (nbr_offsets.diff() == 0).view(2, 6, 3, 5)
+    empty = torch.tensor([not c for c in brute_candidates(grid)]).view(2, 6, 3, 5)
     assert empty.any() and not empty.all()
     tokens = out.permute(0, 1, 3, 4, 2)[empty]
     torch.testing.assert_close(tokens, module.proj.bias.expand_as(tokens))
 
 
 def test_cross_image_attention_gradients_and_float32() -> None:
+    """float32 gradients of the input and of every parameter against the float64 gradients
+    of the token-by-token reference (docs/spec.md's float32 bound)."""
     torch.manual_seed(0)
     module = CrossImageAttention(16, num_heads=2, backend="torch", **GRID)
+    reference = copy.deepcopy(module).double()
     x = torch.randn(2, 6, 16, 3, 5, requires_grad=True)
-    module(x, points=_rig_points()).square().sum().backward()
-    assert x.grad is not None and x.grad.abs().sum() > 0
+    weight = torch.randn(2, 6, 16, 3, 5)
+    points = _rig_points()
+    out = module(x, points=points)
+    assert out.dtype == torch.float32
+    (out * weight).sum().backward()
+    x64 = x.detach().double().requires_grad_()
+    grid = cdo.build_grid(points, None, backend="torch", **GRID)
+    ref = _reference(reference, x64, grid)
+    (ref * weight.double()).sum().backward()
+    assert rel_err(out, ref) <= 1e-5
+    assert rel_err(x.grad, x64.grad) <= 1e-5
+    ref_params = dict(reference.named_parameters())
     for name, p in module.named_parameters():
-        assert p.grad is not None and p.grad.abs().sum() > 0, name
+        assert rel_err(p.grad, ref_params[name].grad) <= 1e-5, name
 
 
 def test_cross_image_attention_bad_inputs() -> None:
@@ -131,17 +145,27 @@ def test_camera_ray_embedding_rig_shapes() -> None:
 
 
 def test_cam_fusion() -> None:
+    # Hand-set 3x3 kernels over [x ; emb] (2 + 3 channels): output 0 = x_1 + 2 emb_0 at the
+    # same token + 0.5; output 1 = 3 emb_2 of the token above (0 in the first row, padding)
+    # - 1. Each image is convolved on its own.
+    fusion = CAMFusion(2, 3)
+    with torch.no_grad():
+        fusion.conv.weight.zero_()
+        fusion.conv.weight[0, 1, 1, 1] = 1.0
+        fusion.conv.weight[0, 2, 1, 1] = 2.0
+        fusion.conv.weight[1, 4, 0, 1] = 3.0
+        fusion.conv.bias.copy_(torch.tensor([0.5, -1.0]))
     torch.manual_seed(0)
-    fusion = CAMFusion(8, 15)
-    x = torch.randn(2, 6, 8, 3, 5)
-    emb = torch.randn(2, 6, 15, 3, 5, dtype=torch.float64)
+    x = torch.randn(2, 6, 2, 3, 5)
+    emb = torch.randn(2, 6, 3, 3, 5, dtype=torch.float64)
     out = fusion(x, emb)
     assert out.shape == x.shape and out.dtype == torch.float32
-    expected = fusion.conv(torch.cat([x, emb.float()], 2).flatten(0, 1)).view_as(out)
-    torch.testing.assert_close(out, expected)
-    assert not torch.allclose(fusion(x, emb + 1.0), out)
+    e = emb.float()
+    torch.testing.assert_close(out[:, :, 0], x[:, :, 1] + 2.0 * e[:, :, 0] + 0.5)
+    above = torch.cat([torch.zeros_like(e[:, :, 2, :1]), e[:, :, 2, :-1]], dim=2)
+    torch.testing.assert_close(out[:, :, 1], 3.0 * above - 1.0)
     with pytest.raises(ValueError, match="emb must have shape"):
         fusion(x, emb[:, :5])
     with pytest.raises(ValueError, match="x must have shape"):
-        fusion(x[:, :, :4], emb)
-    assert "dim=8, embed_dim=15" in repr(fusion)
+        fusion(x[:, :, :1], emb)
+    assert "dim=2, embed_dim=3" in repr(fusion)

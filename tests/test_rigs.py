@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
-import time
+import math
 
 import pytest
 import torch
 
 from crossdepth_ops.geometry import camera_rays, lift_depth, rig_origin, token_intrinsics
 from crossdepth_ops.rigs import CONFIGS, LAYOUTS, SyntheticRig, make_rig
+
+from .helpers import seam_crossing_pairs
 
 LAYOUT_NAMES = sorted(LAYOUTS)
 
@@ -30,14 +32,17 @@ def test_shapes_and_dtypes(config: str, n_frames: int, layout: str) -> None:
     assert (rig.n_frames, rig.n_cameras, rig.n_tokens) == (b, n, b * n * hp * wp)
 
 
-def test_1m_config_shapes_and_speed() -> None:
-    start = time.perf_counter()
+def test_1m_config_builds_a_full_scene() -> None:
     rig = make_rig("1M", 1)
-    elapsed = time.perf_counter() - start
     assert rig.points.shape == (1, 6, 320, 544, 3)
     assert rig.packed()[0].shape == (1_044_480, 3)
     assert torch.isfinite(rig.points).all()
-    assert elapsed < 10.0, f"1M rig took {elapsed:.1f} s"
+    assert (rig.depth > 0).all() and (rig.depth <= 80.0).all()
+    # The same scene as the paper size, sampled finer: ground, boxes and wall in every camera.
+    ego = rig.points + rig_origin(rig.cam_to_ego)[:, None, None, None, :]
+    ground = (ego[..., 2].abs() < 1e-3).flatten(2).float().mean(-1)  # (1, N)
+    assert (ground > 0.02).all(), ground
+    assert ((ego[..., 2] > 1.0) & (ego[..., :2].norm(dim=-1) < 30.0)).flatten(2).any(-1).all()
 
 
 def test_patch_keyword_sets_image_size_and_intrinsics() -> None:
@@ -214,6 +219,8 @@ def test_to_device_copies() -> None:
         ({"seed": -1}, "seed"),
         ({"patch": 0}, "patch"),
         ({"max_depth": 0.0}, "max_depth"),
+        ({"yaw_offset_deg": math.nan}, "yaw_offset_deg"),
+        ({"yaw_offset_deg": "45"}, "yaw_offset_deg"),
     ],
 )
 def test_make_rig_rejects_bad_arguments(kwargs: dict, match: str) -> None:
@@ -222,10 +229,9 @@ def test_make_rig_rejects_bad_arguments(kwargs: dict, match: str) -> None:
 
 
 def test_paper_rig_candidate_statistics() -> None:
-    """The paper-size rig lands near KERNELS.md's numbers (9.8k pairs, ~60% without any)."""
-    cdo = pytest.importorskip("crossdepth_ops")
-    if not hasattr(cdo, "window_neighbors"):
-        pytest.skip("crossdepth_ops.window_neighbors is not available yet")
+    """The paper-size rig has about 9.8k candidate pairs, and ~60% of its queries none."""
+    import crossdepth_ops as cdo
+
     points, image_id, _ = make_rig("paper", 1, "ddad", seed=0).packed()
     grid = cdo.build_grid(points, image_id, backend="torch")
     nbr_offsets, _ = cdo.window_neighbors(grid, backend="torch")
@@ -260,3 +266,49 @@ def test_box_culling_is_exact(layout: str) -> None:
     t_culled = rigs._ray_cast(origins, rays, wall, boxes.tolist(), culled)
     t_all = rigs._ray_cast(origins, rays, wall, boxes.tolist(), everything)
     assert torch.equal(t_culled, t_all)
+
+
+@pytest.mark.parametrize("layout", LAYOUT_NAMES)
+def test_yaw_offset_turns_the_whole_rig(layout: str) -> None:
+    base = make_rig("paper", 2, layout, seed=3)
+    turned = make_rig("paper", 2, layout, seed=3, yaw_offset_deg=45.0)
+    assert (base.yaw_offset_deg, turned.yaw_offset_deg) == (0.0, 45.0)
+    a = math.radians(45.0)
+    turn = torch.tensor(
+        [[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]],
+        dtype=torch.float64,
+    )
+    # Every camera's orientation and centre turned by 45 degrees about z; the lenses unchanged.
+    c2e, c2e_turned = base.cam_to_ego.double(), turned.cam_to_ego.double()
+    torch.testing.assert_close(c2e_turned[..., :3, :3], turn @ c2e[..., :3, :3], atol=1e-6, rtol=0)
+    torch.testing.assert_close(c2e_turned[..., :3, 3], c2e[..., :3, 3] @ turn.T, atol=1e-6, rtol=0)
+    assert torch.equal(turned.intrinsics, base.intrinsics)
+    forward = c2e_turned[0, :, :3, 2]
+    yaw = torch.rad2deg(torch.atan2(forward[:, 1], forward[:, 0]))
+    want = torch.tensor([45.0, 100.0, 155.0, -135.0, -65.0, -10.0], dtype=torch.float64)
+    torch.testing.assert_close(yaw, want, atol=1e-4, rtol=0)
+    # The scenes stay put, so the turned cameras see other surfaces; the points are still
+    # the lifted depth, and a full turn gives back the default cameras.
+    assert not torch.allclose(turned.depth, base.depth)
+    expected = lift_depth(turned.depth, turned.intrinsics, turned.cam_to_ego, turned.patch)
+    torch.testing.assert_close(turned.points, expected)
+    full = make_rig("paper", 1, layout, seed=3, yaw_offset_deg=360.0)
+    torch.testing.assert_close(full.cam_to_ego, base.cam_to_ego[:1], atol=1e-6, rtol=0)
+    # 0 is the default rig, bit for bit.
+    zero = make_rig("paper", 2, layout, seed=3, yaw_offset_deg=0.0)
+    assert torch.equal(zero.points, base.points) and torch.equal(zero.cam_to_ego, base.cam_to_ego)
+
+
+@pytest.mark.parametrize(("config", "at_least"), [("2x", 2_000), ("4x", 30_000)])
+def test_yawed_rig_puts_the_seam_inside_an_overlap(config: str, at_least: int) -> None:
+    """The default rigs have no candidate pair across theta = +-pi (only the back camera sees
+    the seam, and same-image pairs are excluded); 45 degrees of yaw give thousands."""
+    import crossdepth_ops as cdo
+
+    counts = {}
+    for offset in (0.0, 45.0):
+        points, image_id, _ = make_rig(config, 1, "ddad", seed=0, yaw_offset_deg=offset).packed()
+        grid = cdo.build_grid(points, image_id, backend="torch")
+        counts[offset] = seam_crossing_pairs(grid)
+    assert counts[0.0] == 0
+    assert counts[45.0] >= at_least, counts

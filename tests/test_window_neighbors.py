@@ -1,4 +1,4 @@
-"""window_neighbors: wrap, clipped rows, de-duplication, exclusion, symmetry (SPEC.md 3)."""
+"""window_neighbors: wrap, clipped rows, de-duplication, exclusion, symmetry (docs/spec.md 3)."""
 
 from __future__ import annotations
 
@@ -6,8 +6,18 @@ import pytest
 import torch
 
 import crossdepth_ops as cdo
+from crossdepth_ops.rigs import make_rig
 
-from .helpers import brute_candidates, grid_from_cells, random_rig_grid
+from .helpers import (
+    SHAPE_FAMILIES,
+    brute_candidates,
+    dense_cell_grid,
+    grid_from_cells,
+    grid_oracle,
+    lists_to_csr,
+    random_rig_grid,
+    seam_crossing_pairs,
+)
 
 
 def _lists(grid, backend):
@@ -116,8 +126,9 @@ def test_zero_tokens(cpu_backend, n_theta, n_h, window):
     """A grid without tokens has empty lists (the reference once failed to reshape them), and
     the attention over it returns empty outputs and gradients."""
     empty = torch.zeros(0, dtype=torch.int64)
-    grid = grid_from_cells(empty, empty, n_theta=n_theta, n_h=n_h, window=window,
-                           backend=cpu_backend)
+    grid = grid_from_cells(
+        empty, empty, n_theta=n_theta, n_h=n_h, window=window, backend=cpu_backend
+    )
     nbr_off, nbr_idx = cdo.window_neighbors(grid, backend=cpu_backend)
     assert nbr_off.tolist() == [0] and nbr_idx.numel() == 0
     q = torch.zeros(0, 2, 4, requires_grad=True)
@@ -125,3 +136,58 @@ def test_zero_tokens(cpu_backend, n_theta, n_h, window):
     assert out.shape == (0, 2, 4) and lse.shape == (0, 2)
     (grad,) = torch.autograd.grad(out.sum(), q, allow_unused=True)
     assert grad is None or grad.shape == (0, 2, 4)
+
+
+@pytest.mark.parametrize("exclude", [True, False])
+@pytest.mark.parametrize("family", list(SHAPE_FAMILIES))
+def test_shape_families_match_brute_force(cpu_backend, family, exclude):
+    """Every shape family the fast backends are tested on (windows 7-31, one column, one row,
+    several frames, n_theta <= 2r, exclusion off), against the pair-by-pair brute force."""
+    n, n_theta, n_h, window, n_frames = SHAPE_FAMILIES[family]
+    grid = dense_cell_grid(
+        n,
+        n_theta,
+        n_h,
+        window,
+        n_frames,
+        seed=n + window,
+        exclude_same_image=exclude,
+        backend=cpu_backend,
+    )
+    brute = brute_candidates(grid)
+    assert sum(map(len, brute)) > 0
+    assert _lists(grid, cpu_backend) == brute
+
+
+@pytest.mark.parametrize("exclude", [True, False])
+@pytest.mark.parametrize("family", list(SHAPE_FAMILIES))
+def test_cell_oracle_matches_brute_force(family, exclude):
+    """The cell-by-cell oracle that the rig tests use states the same relation."""
+    n, n_theta, n_h, window, n_frames = SHAPE_FAMILIES[family]
+    grid = dense_cell_grid(n, n_theta, n_h, window, n_frames, seed=n, exclude_same_image=exclude)
+    assert grid_oracle(grid) == brute_candidates(grid)
+
+
+@pytest.fixture(scope="module")
+def yawed_rig_tokens() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Packed tokens of two 2x frames of the rig turned by 45 degrees (seam in an overlap)."""
+    return make_rig("2x", 2, seed=0, yaw_offset_deg=45.0).packed()
+
+
+@pytest.mark.parametrize("exclude", [True, False])
+def test_yawed_rig_matches_cell_oracle(cpu_backend, yawed_rig_tokens, exclude):
+    """A rig whose theta = +-pi seam falls inside a camera overlap: thousands of candidate
+    pairs wrap around the cylinder, and every backend's lists equal the oracle's."""
+    points, image_id, frame_id = yawed_rig_tokens
+    grid = cdo.build_grid(
+        points,
+        image_id,
+        frame_id=frame_id,
+        n_frames=2,
+        exclude_same_image=exclude,
+        backend=cpu_backend,
+    )
+    assert seam_crossing_pairs(grid) >= 4_000
+    want = lists_to_csr(grid_oracle(grid))
+    got = cdo.window_neighbors(grid, backend=cpu_backend)
+    assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])

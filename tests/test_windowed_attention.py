@@ -1,4 +1,4 @@
-"""windowed_attention: forward/LSE, empty and invalid queries, gradients (SPEC.md 4)."""
+"""windowed_attention: forward/LSE, empty and invalid queries, gradients (docs/spec.md 4)."""
 
 from __future__ import annotations
 
@@ -8,8 +8,26 @@ import pytest
 import torch
 
 import crossdepth_ops as cdo
+from crossdepth_ops.rigs import make_rig
 
-from .helpers import dense_reference, grid_from_cells, random_rig_grid, rel_err
+from .helpers import (
+    SHAPE_FAMILIES,
+    brute_candidates,
+    candidate_mask,
+    dense_attention,
+    dense_cell_grid,
+    dense_reference,
+    grid_from_cells,
+    grid_oracle,
+    list_attention,
+    random_rig_grid,
+    rel_err,
+    seam_crossing_pairs,
+)
+
+# Relative Frobenius error allowed against the float64 references: docs/spec.md's bound for
+# float32; float64 sums the same few terms in another order (a few ulps).
+TOL = {torch.float32: 1e-5, torch.float64: 1e-12}
 
 
 def _qkv(n, h, c, dtype, seed, requires_grad=False):
@@ -57,11 +75,11 @@ def test_random_rigs_match_dense_reference(cpu_backend, dtype, exclude):
     ref_out, ref_lse = dense_reference(q, k, v, grid)
     assert out.dtype == dtype and out.is_contiguous()
     assert lse.dtype == (torch.float64 if dtype == torch.float64 else torch.float32)
-    assert rel_err(out, ref_out) <= 1e-5
+    assert rel_err(out, ref_out) <= TOL[dtype]
     finite = torch.isfinite(ref_lse)
     assert torch.equal(torch.isfinite(lse), finite)
     assert finite.any() and (~finite).any()
-    assert rel_err(lse[finite], ref_lse[finite]) <= 1e-5
+    assert rel_err(lse[finite], ref_lse[finite]) <= TOL[dtype]
 
 
 def test_invalid_and_empty_queries_get_zero_output_and_gradient(cpu_backend):
@@ -97,18 +115,7 @@ def test_gradients_match_dense_reference(cpu_backend):
     g = torch.randn(300, 2, 8)
     cdo.windowed_attention(q, k, v, grid, backend=cpu_backend).backward(g)
     q64, k64, v64 = (x.detach().double().requires_grad_() for x in (q, k, v))
-    ref, _ = dense_reference(q64, k64, v64, grid)
-    # dense_reference detaches, so differentiate the same dense formula here.
-    from .helpers import brute_candidates
-
-    mask = torch.zeros(300, 300, dtype=torch.bool)
-    for t, c in enumerate(brute_candidates(grid)):
-        mask[t, c] = True
-    s = torch.einsum("thc,shc->hts", q64, k64) * 8**-0.5
-    s = s.masked_fill(~mask, -math.inf)
-    p = torch.nan_to_num(torch.softmax(s, dim=-1), nan=0.0)
-    out64 = torch.einsum("hts,shc->thc", p, v64)
-    assert rel_err(out64, ref) < 1e-12
+    out64, _ = dense_attention(q64, k64, v64, candidate_mask(brute_candidates(grid)))
     out64.backward(g.double())
     for ours, theirs in ((q.grad, q64.grad), (k.grad, k64.grad), (v.grad, v64.grad)):
         assert rel_err(ours, theirs) <= 1e-5
@@ -155,3 +162,103 @@ def test_chunking_does_not_change_results(monkeypatch):
     assert window.CHUNK_ELEMENTS != 64  # only the attention module's budget changes
     small = cdo.windowed_attention(q, k, v, grid, backend="torch")
     assert rel_err(small, full) < 1e-14
+
+
+def _fwd_bwd(q, k, v, grid, grad_out, backend):
+    """(out, lse, dq, dk, dv) of the op on fresh leaves."""
+    q, k, v = (x.detach().requires_grad_() for x in (q, k, v))
+    out, lse = cdo.windowed_attention(q, k, v, grid, return_lse=True, backend=backend)
+    out.backward(grad_out)
+    return out, lse, q.grad, k.grad, v.grad
+
+
+def _reference_fwd_bwd(q, k, v, attend, grad_out):
+    """(out, lse, dq, dk, dv) in float64 from ``attend(q, k, v) -> (out, lse)``."""
+    q, k, v = (x.detach().double().requires_grad_() for x in (q, k, v))
+    out, lse = attend(q, k, v)
+    out.backward(grad_out.double())
+    return out, lse, q.grad, k.grad, v.grad
+
+
+def _assert_matches(got, want, dtype):
+    for name, a, b in zip(("out", "dq", "dk", "dv"), (got[0], *got[2:]), (want[0], *want[2:])):
+        assert rel_err(a, b) <= TOL[dtype], f"{name} {dtype}: {rel_err(a, b):.2e}"
+    finite = torch.isfinite(want[1])
+    assert torch.equal(torch.isfinite(got[1]), finite) and finite.any()
+    assert rel_err(got[1][finite], want[1][finite]) <= TOL[dtype]
+
+
+@pytest.mark.parametrize("exclude", [True, False])
+@pytest.mark.parametrize("family", list(SHAPE_FAMILIES))
+def test_shape_families_match_dense_reference(cpu_backend, family, exclude):
+    """The forward, lse and gradients on every shape family the fast backends are tested on
+    (their oracle is the torch reference), against float64 attention under the brute-force
+    pair mask."""
+    n, n_theta, n_h, window, n_frames = SHAPE_FAMILIES[family]
+    grid = dense_cell_grid(
+        n,
+        n_theta,
+        n_h,
+        window,
+        n_frames,
+        seed=n + window,
+        exclude_same_image=exclude,
+        backend=cpu_backend,
+    )
+    mask = candidate_mask(brute_candidates(grid))
+    for dtype in (torch.float64, torch.float32):
+        q, k, v = _qkv(n, 2, 4, dtype, n_theta + window)
+        go = torch.randn(n, 2, 4, dtype=dtype)
+        got = _fwd_bwd(q, k, v, grid, go, cpu_backend)
+        want = _reference_fwd_bwd(q, k, v, lambda q, k, v: dense_attention(q, k, v, mask), go)
+        _assert_matches(got, want, dtype)
+
+
+# Small versions of the shape families, for gradcheck: (tokens, n_theta, n_h, window, frames).
+GRADCHECK_FAMILIES = {
+    "w7": (24, 6, 3, 7, 1),
+    "w31": (24, 64, 32, 31, 1),
+    "n_theta1-n_h1": (12, 1, 1, 5, 1),
+    "n_h1": (20, 9, 1, 3, 1),
+    "n_theta3-w5": (20, 3, 2, 5, 1),
+    "3frames": (30, 4, 2, 3, 3),
+}
+
+
+@pytest.mark.parametrize("exclude", [True, False])
+@pytest.mark.parametrize("family", list(GRADCHECK_FAMILIES))
+def test_gradcheck_shape_families(family, exclude):
+    """Finite differences of the torch reference over q, k and v in every regime (float64)."""
+    n, n_theta, n_h, window, n_frames = GRADCHECK_FAMILIES[family]
+    grid = dense_cell_grid(
+        n, n_theta, n_h, window, n_frames, seed=n * window, exclude_same_image=exclude
+    )
+    assert sum(map(len, brute_candidates(grid))) > n  # several candidates per query
+    q, k, v = _qkv(n, 2, 2, torch.float64, n + window, requires_grad=True)
+
+    def f(q, k, v):
+        return cdo.windowed_attention(q, k, v, grid, backend="torch")
+
+    assert torch.autograd.gradcheck(f, (q, k, v), eps=1e-6, atol=1e-8, rtol=1e-6, fast_mode=True)
+
+
+@pytest.fixture(scope="module")
+def yawed_rig_grid():
+    """The 2x rig turned by 45 degrees (its theta = +-pi seam inside a camera overlap)."""
+    points, image_id, _ = make_rig("2x", 1, seed=0, yaw_offset_deg=45.0).packed()
+    grid = cdo.build_grid(points, image_id, backend="torch")
+    return grid, grid_oracle(grid)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_yawed_rig_matches_oracle_reference(cpu_backend, yawed_rig_grid, dtype):
+    """Attention on a rig with thousands of pairs across the seam, forward and backward,
+    against float64 attention over the cell oracle's lists."""
+    grid, lists = yawed_rig_grid
+    assert seam_crossing_pairs(grid) >= 2_000
+    n = grid.n_tokens
+    q, k, v = _qkv(n, 2, 8, dtype, 21)
+    go = torch.randn(n, 2, 8, dtype=dtype)
+    got = _fwd_bwd(q, k, v, grid, go, cpu_backend)
+    want = _reference_fwd_bwd(q, k, v, lambda q, k, v: list_attention(q, k, v, lists), go)
+    _assert_matches(got, want, dtype)
