@@ -5,7 +5,10 @@ CrossDepth 8.1 GB train / 1.0 GB inference, CylinderDepth 8.0 / 0.7, SurroundDep
 12.6 / 1.4, VFDepth 11.0 / 3.3. The goal is to stay below the paper's own CrossDepth figures.
 
 Run from the repository root:
-    python -m benchmarks.bench_model_memory --out results/model_memory.json
+    python -m benchmarks.bench_model_memory --out benchmarks/out/model_memory.json
+
+A card's committed result is benchmarks/results/<card>/model_memory.json (the card folders of
+``python -m benchmarks.report --save``).
 
 Train step: AdamW, an L1 loss on the final depth, forward + backward + optimiser step,
 measured on the second step (the optimiser state exists by then). Inference: eval mode under
@@ -26,7 +29,8 @@ from typing import Any
 
 import torch
 
-from benchmarks.common import machine_info, window_stats
+from benchmarks.inputs import window_stats
+from benchmarks.measure import machine_info
 from crossdepth_ops.models import CrossDepthNet
 from crossdepth_ops.ops.registry import resolve_backend
 from crossdepth_ops.rigs import make_rig

@@ -15,7 +15,9 @@ from typing import Any
 import pytest
 import torch
 
-from benchmarks import common as cm
+from benchmarks import measure
+from benchmarks.inputs import BenchInputs, make_inputs
+from benchmarks.measure import measure_peak_extra, synchronize
 
 SMALL_CONFIGS = ("paper", "paper_b4", "2x")
 LARGE_CONFIGS = ("4x", "1M")
@@ -46,7 +48,7 @@ def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
 
 
 def pytest_benchmark_update_machine_info(config: pytest.Config, machine_info: dict) -> None:
-    machine_info["crossdepth_ops"] = cm.machine_info(_device(config))
+    machine_info["crossdepth_ops"] = measure.machine_info(_device(config))
 
 
 @pytest.fixture(scope="session")
@@ -55,17 +57,17 @@ def bench_device(pytestconfig: pytest.Config) -> torch.device:
 
 
 @pytest.fixture(scope="session")
-def bench_inputs(bench_device: torch.device) -> Callable[[str, torch.dtype], cm.BenchInputs]:
+def bench_inputs(bench_device: torch.device) -> Callable[[str, torch.dtype], BenchInputs]:
     """Factory (config, dtype) -> BenchInputs; the two most recent are cached (the large
     configs hold gigabytes)."""
-    cache: OrderedDict[tuple[str, torch.dtype], cm.BenchInputs] = OrderedDict()
+    cache: OrderedDict[tuple[str, torch.dtype], BenchInputs] = OrderedDict()
 
-    def get(config: str, dtype: torch.dtype) -> cm.BenchInputs:
+    def get(config: str, dtype: torch.dtype) -> BenchInputs:
         key = (config, dtype)
         if key not in cache:
             while len(cache) >= 2:
                 cache.popitem(last=False)
-            cache[key] = cm.make_inputs(config, bench_device, dtype)
+            cache[key] = make_inputs(config, bench_device, dtype)
         cache.move_to_end(key)
         return cache[key]
 
@@ -95,12 +97,12 @@ def bench_run(benchmark: Any, bench_device: torch.device, pytestconfig: pytest.C
 
     def run(fn: Callable[[], Any], **extra: Any) -> None:
         fn()  # warm-up: compilation, kernel loading, allocator caches
-        peak, _ = cm.measure_peak_extra(fn, bench_device)
+        peak, _ = measure_peak_extra(fn, bench_device)
         benchmark.extra_info.update(extra, device=bench_device.type, peak_extra_bytes=peak)
 
         def synced() -> None:
             fn()
-            cm.synchronize(bench_device)
+            synchronize(bench_device)
 
         benchmark.pedantic(synced, rounds=pytestconfig.getoption("--bench-rounds"),
                            warmup_rounds=1, iterations=1)

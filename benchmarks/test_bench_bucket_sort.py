@@ -8,14 +8,14 @@ import pytest
 import torch
 
 import crossdepth_ops as cdo
-from benchmarks import common as cm
+from benchmarks.inputs import BenchInputs
 from crossdepth_ops.ops import registry
 
 
 @pytest.mark.parametrize("backend", list(registry.BACKENDS))
 def test_bucket_sort(
     bench_run: Callable[..., None],
-    bench_inputs: Callable[[str, torch.dtype], cm.BenchInputs],
+    bench_inputs: Callable[[str, torch.dtype], BenchInputs],
     require_backend: Callable[[str], None],
     backend: str,
     config_name: str,

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 import crossdepth_ops as cdo
-from benchmarks import common as cm
+from benchmarks.inputs import BenchInputs, parse_dtype
 from crossdepth_ops.ops import registry
 
 
@@ -16,7 +16,7 @@ from crossdepth_ops.ops import registry
 @pytest.mark.parametrize("backend", list(registry.BACKENDS))
 def test_cylinder_bin(
     bench_run: Callable[..., None],
-    bench_inputs: Callable[[str, torch.dtype], cm.BenchInputs],
+    bench_inputs: Callable[[str, torch.dtype], BenchInputs],
     require_backend: Callable[[str], None],
     backend: str,
     config_name: str,
@@ -24,7 +24,7 @@ def test_cylinder_bin(
 ) -> None:
     require_backend(backend)
     inp = bench_inputs(config_name, torch.float32)
-    points = inp.points.to(cm.parse_dtype(dtype))
+    points = inp.points.to(parse_dtype(dtype))
     bench_run(
         lambda: cdo.cylinder_bin(points, frame_id=inp.frame_id, n_frames=inp.n_frames,
                                  backend=backend),

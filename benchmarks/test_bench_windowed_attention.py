@@ -7,7 +7,9 @@ from collections.abc import Callable
 import pytest
 import torch
 
-from benchmarks import common as cm
+from benchmarks.inputs import BenchInputs, parse_dtype
+from benchmarks.measure import available_memory, fmt_bytes
+from benchmarks.methods import Ours, run_pass
 from crossdepth_ops.ops import registry
 
 
@@ -16,7 +18,7 @@ from crossdepth_ops.ops import registry
 @pytest.mark.parametrize("backend", list(registry.BACKENDS))
 def test_windowed_attention(
     bench_run: Callable[..., None],
-    bench_inputs: Callable[[str, torch.dtype], cm.BenchInputs],
+    bench_inputs: Callable[[str, torch.dtype], BenchInputs],
     require_backend: Callable[[str], None],
     bench_device: torch.device,
     backend: str,
@@ -25,12 +27,12 @@ def test_windowed_attention(
     pass_: str,
 ) -> None:
     require_backend(backend)
-    method = cm.Ours(backend)
-    reason = method.unavailable_reason(bench_device, cm.parse_dtype(dtype))
+    method = Ours(backend)
+    reason = method.unavailable_reason(bench_device, parse_dtype(dtype))
     if reason is not None:
         pytest.skip(reason)
-    inp = bench_inputs(config_name, cm.parse_dtype(dtype))
-    need, free = method.estimate_bytes(inp, pass_), cm.available_memory(bench_device)
+    inp = bench_inputs(config_name, parse_dtype(dtype))
+    need, free = method.estimate_bytes(inp, pass_), available_memory(bench_device)
     if need > free:
-        pytest.skip(f"needs ~{cm.fmt_bytes(need)}, {cm.fmt_bytes(free)} available")
-    bench_run(cm.run_pass(method, inp, pass_), pass_=pass_, **inp.stats.as_dict())
+        pytest.skip(f"needs ~{fmt_bytes(need)}, {fmt_bytes(free)} available")
+    bench_run(run_pass(method, inp, pass_), pass_=pass_, **inp.stats.as_dict())

@@ -1,4 +1,4 @@
-"""CPU timing of the Warp pipeline against dense SDPA and the torch reference (issue 5's goal).
+"""CPU timing of the Warp pipeline against dense SDPA and the torch reference.
 
 Run as ``python -m benchmarks.warp_cpu_timing [--configs paper 2x] [--repeats 11]``. For each
 rig config (``crossdepth_ops.rigs.make_rig``, one frame, fp32, H = 8, C = 48, random q/k/v)

@@ -9,17 +9,22 @@ Samples)", "... (Not-issued Samples)") and "Instructions Executed" when the repo
 SourceCounters section. Printed: the total of every numeric column, the rows that hold the
 most stall samples (with their share and running total) and, for SASS, the samples by opcode.
 The column names are found by their words, not fixed positions, so exports of other ncu
-versions read the same; an export without a sampling column prints its header and exits 2
-(scripts/device_run.sh's ``ncusrc`` stage writes these exports; the 4x backward's waits are
-the open question of benchmarks/notes_cuda.md, sessions 46-47). ncu 2025's SASS export lists
-each instruction twice (the whole table again): repeated rows are dropped.
+versions read the same; an export without a sampling column prints its header and exits 2.
+ncu 2025's SASS export lists each instruction twice (the whole table again): repeated rows
+are dropped. An export of the attention backward at 4x, for example (the build has
+-lineinfo)::
 
-ncu's CUDA-line page (``--print-source cuda``) came back without its metric columns in the
-first run (H100, 2026-12-23), so the lines come from the build instead: ``--listing`` takes
-``nvdisasm -g`` output of the kernels' cubins (``cuobjdump -xelf all`` of the objects). The
-function whose instructions match the export's (same count, nearly all opcodes equal) gives
-each address its source line (the innermost one, as ``-g`` prints it), and the summary adds
-the lines that hold the most samples, with their stall reasons and source text.
+    ncu --kernel-name regex:attention_bwd --launch-skip 2 --launch-count 2 \
+        --section WarpStateStats --section SourceCounters --import-source yes -o bwd \
+        python scripts/profile_cuda.py --configs 4x --plain 3
+    ncu -i bwd.ncu-rep --page source --csv --print-source sass --launch-count 1 > bwd.csv
+
+ncu's CUDA-line page (``--print-source cuda``) can come back without its metric columns,
+so the lines come from the build instead: ``--listing`` takes ``nvdisasm -g`` output of the
+kernels' cubins (``cuobjdump -xelf all`` of the objects). The function whose instructions
+match the export's (same count, nearly all opcodes equal) gives each address its source line
+(the innermost one, as ``-g`` prints it), and the summary adds the lines that hold the most
+samples, with their stall reasons and source text.
 """
 
 from __future__ import annotations

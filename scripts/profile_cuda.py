@@ -2,10 +2,12 @@
 
     python scripts/profile_cuda.py [--configs paper,4x,1M] [--out DIR]
 
-For each config: bin + sort + attention fwd + bwd through the raw ops, 20 (paper, 2x),
-5 (4x) or 2 (1M: attention only) iterations under torch.profiler; prints each kernel's
-count and mean device time, and writes ``profile_<config>.txt`` and one chrome trace of
-the paper config under --out. Kernel names feed ``ncu --kernel-name``.
+For each config: bin + sort + attention fwd + bwd through the public API (``cdo.build_grid``,
+``cdo.windowed_attention``, ``torch.autograd.grad``; bfloat16, H = 8, C = 48), 20 (paper,
+2x), 5 (4x) or 2 (1M: attention only) iterations under torch.profiler; prints each kernel's
+count and mean device time, and writes ``profile_<config>.txt`` and one chrome trace of the
+paper config under --out. Kernel names feed ``ncu --kernel-name`` (``--plain N`` runs the
+step N times without the profiler, for ncu; see scripts/ncu_source_summary.py).
 """
 
 from __future__ import annotations
@@ -18,34 +20,27 @@ import torch
 from torch.profiler import ProfilerActivity, profile
 
 import crossdepth_ops as cdo
-from crossdepth_ops.backends import cuda as kernels
 from crossdepth_ops.rigs import make_rig
 
-N_THETA, N_H, WINDOW, HEADS, DIM = 360, 128, 5, 8, 48
+HEADS, DIM = 8, 48
 
 
 def profile_config(config: str, out: Path, plain: int = 0) -> str:
     """Profile one config; returns the printed table. With ``plain`` > 0, run the step that
     many times without torch.profiler (for ncu, which must own the kernels' counters)."""
     dev = torch.device("cuda")
-    pts, img, fid = (x.to(dev) for x in make_rig(config, seed=0).packed())
+    pts, img, _ = (x.to(dev) for x in make_rig(config, seed=0).packed())
     n = pts.shape[0]
-    valid = torch.ones(n, dtype=torch.bool, device=dev)
     grid = cdo.build_grid(pts, img, n_frames=1, backend="cuda")
-    q, k, v, go = (torch.randn(n, HEADS, DIM, device=dev, dtype=torch.bfloat16)
-                   for _ in range(4))
-    scale = DIM**-0.5
+    q, k, v = (torch.randn(n, HEADS, DIM, device=dev, dtype=torch.bfloat16).requires_grad_()
+               for _ in range(3))
+    go = torch.randn_like(q)
     attention_only = config == "1M"
 
     def step() -> None:
-        if attention_only:
-            cell, order, offsets = grid.cell, grid.order, grid.offsets
-        else:
-            cell, _ = kernels.cylinder_bin(pts, fid, valid, None, 1, N_THETA, N_H)
-            order, offsets, _ = kernels.bucket_sort(cell, N_THETA * N_H)
-        geo = (cell, img, order, offsets, N_THETA, N_H, WINDOW, True, scale)
-        o, lse = kernels.windowed_attention_fwd(q, k, v, *geo)
-        kernels.windowed_attention_bwd(go, q, k, v, o, lse, *geo)
+        g = grid if attention_only else cdo.build_grid(pts, img, n_frames=1, backend="cuda")
+        out = cdo.windowed_attention(q, k, v, g, backend="cuda")
+        torch.autograd.grad(out, (q, k, v), go)
 
     if plain:
         for _ in range(plain):

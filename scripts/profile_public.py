@@ -28,7 +28,9 @@ from typing import Any
 import torch
 from torch.profiler import ProfilerActivity, profile
 
-from benchmarks import common as cm
+from benchmarks.inputs import make_inputs
+from benchmarks.measure import machine_info, time_callable, timed_once
+from benchmarks.methods import Ours, run_pass
 from crossdepth_ops.backends import cuda as kernels
 
 N_THETA, N_H, WINDOW = 360, 128, 5
@@ -36,7 +38,7 @@ N_THETA, N_H, WINDOW = 360, 128, 5
 
 def event_median_ms(fn: Callable[[], Any], repeats: int = 200) -> float:
     """Median of CUDA events around back-to-back calls (the report's timing)."""
-    return cm.time_callable(fn, torch.device("cuda"), repeats=repeats, warmup=10).median * 1e3
+    return time_callable(fn, torch.device("cuda"), repeats=repeats, warmup=10).median * 1e3
 
 
 def host_us(fn: Callable[[], Any], calls: int = 200) -> float:
@@ -53,7 +55,7 @@ def host_us(fn: Callable[[], Any], calls: int = 200) -> float:
 def sync_wall_us(fn: Callable[[], Any], calls: int = 50) -> float:
     """Median wall time of one call from an idle GPU to its completion."""
     dev = torch.device("cuda")
-    return statistics.median(cm.timed_once(fn, dev) for _ in range(calls)) * 1e6
+    return statistics.median(timed_once(fn, dev) for _ in range(calls)) * 1e6
 
 
 def main() -> None:
@@ -63,8 +65,8 @@ def main() -> None:
     args = p.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     dev = torch.device("cuda")
-    inp = cm.make_inputs(args.config, dev, torch.bfloat16, grid_backend="cuda")
-    ours = cm.Ours("cuda")
+    inp = make_inputs(args.config, dev, torch.bfloat16, grid_backend="cuda")
+    ours = Ours("cuda")
     t = inp.n_tokens
     valid = torch.ones(t, dtype=torch.bool, device=dev)
     n_cells = inp.n_frames * N_THETA * N_H
@@ -84,10 +86,10 @@ def main() -> None:
 
     pieces: dict[str, dict[str, Callable[[], Any]]] = {
         "public": {
-            "grid": cm.run_pass(ours, inp, "grid"),
-            "fwd": cm.run_pass(ours, inp, "fwd"),
-            "fwd+bwd": cm.run_pass(ours, inp, "fwd+bwd"),
-            "pipeline": cm.run_pass(ours, inp, "pipeline"),
+            "grid": run_pass(ours, inp, "grid"),
+            "fwd": run_pass(ours, inp, "fwd"),
+            "fwd+bwd": run_pass(ours, inp, "fwd+bwd"),
+            "pipeline": run_pass(ours, inp, "pipeline"),
         },
         "direct": {
             "grid": direct_grid,
@@ -99,7 +101,7 @@ def main() -> None:
         },
     }
     result: dict[str, Any] = {"config": args.config, "tokens": t,
-                              "machine": cm.machine_info(dev), "pieces": {}}
+                              "machine": machine_info(dev), "pieces": {}}
     lines = [f"== {args.config}: T = {t}, {torch.cuda.get_device_name()}, torch "
              f"{torch.__version__}"]
     lines.append(f"{'path':8s} {'piece':9s} {'events ms':>10s} {'host us':>9s} "

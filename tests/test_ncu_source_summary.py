@@ -83,6 +83,11 @@ SASS_TWICE = ('"Kernel Name","void k(int)"\n'
               '"0x7f20","@P0 IADD3 R1, R1, 0x1, RZ","10","4","0","0"\n')
 SASS_TWICE += SASS_TWICE
 
+# A source file of this repository with a seventh line to show: the listing names it under
+# another root, as a build elsewhere would.
+SOURCE = next(p for p in sorted((ROOT / "csrc").rglob("*.c*"))
+              if len(p.read_text().splitlines()) >= 7 and p.read_text().splitlines()[6].strip())
+SOURCE_REL = SOURCE.relative_to(ROOT / "csrc").as_posix()
 LISTING = """\
 .text._Z5otherv:
         /*0000*/                   EXIT ;
@@ -93,7 +98,7 @@ LISTING = """\
         /*0010*/                   BAR.SYNC.DEFER_BLOCKING 0x0 ;
 \t//## File "/elsewhere/csrc/cuda/tile.cuh", line 3
         /*0020*/              @P0  IADD3 R1, R1, 0x1, RZ ;
-"""
+""".replace("cuda/tile.cuh", SOURCE_REL)
 
 
 def test_repeated_table_is_dropped_and_rows_show_their_stall_reasons():
@@ -111,19 +116,18 @@ def test_listing_gives_the_samples_by_source_line(tmp_path, capsys):
     funcs = ns.read_listing(LISTING.splitlines())
     assert [f.name for f in funcs] == ["_Z5otherv", "_Z1ki"]
     assert funcs[1].offsets == [0, 0x10, 0x20]
-    assert funcs[1].lines == [("/elsewhere/csrc/cuda/tile.cuh", 3),
-                              ("/elsewhere/csrc/cuda/tile.cuh", 7),
-                              ("/elsewhere/csrc/cuda/tile.cuh", 3)]
+    elsewhere = f"/elsewhere/csrc/{SOURCE_REL}"
+    assert funcs[1].lines == [(elsewhere, 3), (elsewhere, 7), (elsewhere, 3)]
     found = ns.match_function(ex, funcs)
     assert found is not None and found[0].name == "_Z1ki" and found[1] == 1.0
     text = ns.summarize_lines(ex, found[0], top=5)
     rows = text.splitlines()[1:]
     # line 3 holds 70 of the 100 samples (two instructions), line 7 the barrier's 30; the
     # source text comes from this repository's csrc/ (the listing's path is elsewhere)
-    assert rows[0].split()[:4] == ["70.0%", "70.0%", "tile.cuh:3", "8"]
+    assert rows[0].split()[:4] == ["70.0%", "70.0%", f"{SOURCE.name}:3", "8"]
     assert "[long_sb 55]" in rows[0]
-    assert rows[1].split()[:4] == ["30.0%", "100.0%", "tile.cuh:7", "4"]
-    here = (ROOT / "csrc" / "cuda" / "tile.cuh").read_text().splitlines()
+    assert rows[1].split()[:4] == ["30.0%", "100.0%", f"{SOURCE.name}:7", "4"]
+    here = SOURCE.read_text().splitlines()
     assert here[6].strip() and rows[1].endswith(here[6].strip()[:90])
     # through main: the listing file; one whose functions do not match exits 3
     csv_path, lst = tmp_path / "k.csv", tmp_path / "k.sass"
