@@ -2,7 +2,7 @@
 
 Pipeline: points -> :func:`cylinder_bin` -> :func:`bucket_sort` (both in
 :func:`build_grid`, which returns a :class:`CylinderGrid`) -> :func:`windowed_attention`
-(fused, differentiable) or :func:`window_neighbors` (explicit lists). See SPEC.md.
+(fused, differentiable) or :func:`window_neighbors` (explicit lists). See docs/spec.md.
 """
 
 from .functional import (
@@ -12,13 +12,14 @@ from .functional import (
     window_neighbors,
     windowed_attention,
 )
-from .grid import CylinderGrid
+from .grid import CylinderGrid, GridArgs
 from .ops.registry import available_backends, backend_unavailable_reason
 
 __version__ = "0.1.0"
 
 __all__ = [
     "CylinderGrid",
+    "GridArgs",
     "available_backends",
     "backend_unavailable_reason",
     "bucket_sort",

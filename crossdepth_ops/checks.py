@@ -35,8 +35,9 @@ def check_tensor(name: str, t: object) -> Tensor:
 
 
 def check_int(name: str, value: object, minimum: int = 1) -> int:
-    """A Python int >= minimum (bools are rejected)."""
-    if isinstance(value, bool) or not isinstance(value, int):
+    """A Python int >= minimum (bools are rejected); a symbolic int (a shape under
+    torch.export or torch.compile with dynamic shapes) is accepted as well."""
+    if isinstance(value, bool) or not isinstance(value, (int, torch.SymInt)):
         raise TypeError(f"{name}: expected an int, got {type(value).__name__} {value!r}")
     if value < minimum:
         raise ValueError(f"{name}: expected an int >= {minimum}, got {value}")

@@ -2,14 +2,40 @@
 
 Every layer and head that attends over the same frame batch reuses one grid: the grid
 holds the cells and the bucket order, never anything of q, k or v.
+
+A CylinderGrid is a registered pytree node (``torch.export.register_dataclass``), so it
+can be an input or output of ``torch.export``'ed and ``torch.compile``'d functions, and a
+safe global for ``torch.load(..., weights_only=True)``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
+
+
+class GridArgs(NamedTuple):
+    """The grid part of every window kernel's arguments (docs/backends.md), in order:
+    ``fn(q, k, v, *grid.args, scale)``.
+
+    Attributes:
+        cell, image_id, order: (T,) int64; offsets: (n_cells + 1,) int64.
+        n_theta, n_h, window: grid columns and rows, window width K_W.
+        exclude_same_image: candidates from other images only.
+    """
+
+    cell: Tensor
+    image_id: Tensor
+    order: Tensor
+    offsets: Tensor
+    n_theta: int
+    n_h: int
+    window: int
+    exclude_same_image: bool
 
 
 @dataclass(frozen=True)
@@ -58,12 +84,36 @@ class CylinderGrid:
     def device(self) -> torch.device:
         return self.cell.device
 
+    @property
+    def args(self) -> GridArgs:
+        """The kernels' grid arguments (see :class:`GridArgs`)."""
+        return GridArgs(
+            self.cell, self.image_id, self.order, self.offsets,
+            self.n_theta, self.n_h, self.window, self.exclude_same_image,
+        )
+
+    def to(self, device: torch.device | str, non_blocking: bool = False) -> CylinderGrid:
+        """The same grid with every tensor on ``device`` (self when already there)."""
+        device = torch.device(device)
+        if self.cell.device == device:
+            return self
+        moved = {
+            f.name: getattr(self, f.name).to(device, non_blocking=non_blocking)
+            for f in dataclasses.fields(self)
+            if isinstance(getattr(self, f.name), Tensor)
+        }
+        return dataclasses.replace(self, **moved)
+
     def __repr__(self) -> str:
         return (
             f"CylinderGrid(T={self.n_tokens}, n_frames={self.n_frames}, n_h={self.n_h}, "
             f"n_theta={self.n_theta}, window={self.window}, "
             f"exclude_same_image={self.exclude_same_image}, device={self.device})"
         )
+
+
+torch.export.register_dataclass(CylinderGrid, serialized_type_name="crossdepth_ops.CylinderGrid")
+torch.serialization.add_safe_globals([CylinderGrid])
 
 
 def pack_point_maps(points: Tensor) -> tuple[Tensor, Tensor, Tensor]:

@@ -1,4 +1,5 @@
-"""Bad input at the public boundary: clear errors naming the argument (SPEC.md, issue 2)."""
+"""Bad input at the public boundary: clear errors naming the argument (docs/spec.md
+section 6)."""
 
 from __future__ import annotations
 
@@ -122,3 +123,13 @@ def test_missing_backend_says_why():
     assert reason
     with pytest.raises(RuntimeError, match="backend 'cuda' is not available on cpu"):
         cdo.windowed_attention(q, q, q, grid, backend="cuda")
+
+
+def test_a_named_backend_refuses_what_it_does_not_support():
+    """auto falls through (tests/test_registry.py); a named backend says why it cannot."""
+    if cdo.backend_unavailable_reason("warp", torch.device("cpu")) is not None:
+        pytest.skip("the warp backend is not available")
+    grid = random_rig_grid(40, 3, 0)
+    q = torch.randn(40, 2, 4, dtype=torch.bfloat16)
+    with pytest.raises(TypeError, match="q: the 'warp' backend supports dtypes"):
+        cdo.windowed_attention(q, q, q, grid, backend="warp")

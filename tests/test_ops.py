@@ -1,14 +1,21 @@
-"""The custom ops: opcheck, fake tensors, torch.compile, build_grid from point maps."""
+"""The crossdepth_ops:: operators: opcheck, fake tensors, torch.compile, the one call path,
+the CUDA extension's fake kernels, build_grid from point maps."""
 
 from __future__ import annotations
+
+import pathlib
+import re
 
 import pytest
 import torch
 
 import crossdepth_ops as cdo
+from crossdepth_ops.backends import torch_ref
 from crossdepth_ops.ops import custom_ops
 
 from .helpers import grid_args, random_rig_grid
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
 def test_opcheck_cylinder_bin(cpu_backend):
@@ -38,23 +45,33 @@ def test_opcheck_window_neighbors(cpu_backend):
 def test_opcheck_windowed_attention(cpu_backend, dtype):
     grid = random_rig_grid(150, 3, 2, backend=cpu_backend)
     q, k, v = (torch.randn(150, 2, 4, dtype=dtype, requires_grad=True) for _ in range(3))
-    args = (q, k, v, *grid_args(grid), 0.5, cpu_backend)
-    torch.library.opcheck(custom_ops.windowed_attention_op, args)
-    out, lse = custom_ops.windowed_attention_op(*args)
-    torch.library.opcheck(
-        custom_ops.windowed_attention_backward_op,
-        (
-            torch.randn_like(out),
-            q.detach(),
-            k.detach(),
-            v.detach(),
-            out.detach(),
-            lse,
-            *grid_args(grid),
-            0.5,
-            cpu_backend,
-        ),
-    )
+    args = (q, k, v, *grid.args, 0.5, cpu_backend)
+    torch.library.opcheck(custom_ops.windowed_attention_fwd_op, args)
+    out, lse = custom_ops.windowed_attention_fwd_op(*args)
+    assert not out.requires_grad  # the operator itself records no graph
+    bwd_args = (torch.randn_like(out), q, k, v, out, lse, *grid.args, 0.5, cpu_backend)
+    torch.library.opcheck(custom_ops.windowed_attention_bwd_op, bwd_args)
+
+
+def test_the_autograd_function_gives_the_operators_outputs(cpu_backend):
+    """Public forward and backward equal the two operators called directly, bit for bit."""
+    grid = random_rig_grid(150, 3, 4, backend=cpu_backend)
+    g = torch.Generator().manual_seed(4)
+    q, k, v = (torch.randn(150, 2, 8, generator=g, dtype=torch.float64) for _ in range(3))
+    go = torch.randn(150, 2, 8, generator=g, dtype=torch.float64)
+    leaves = [t.clone().requires_grad_(True) for t in (q, k, v)]
+    out, lse = cdo.windowed_attention(*leaves, grid, scale=0.3, return_lse=True,
+                                      backend=cpu_backend)
+    grads = torch.autograd.grad(out, leaves, go)
+    ref_out, ref_lse = custom_ops.windowed_attention_fwd_op(q, k, v, *grid.args, 0.3,
+                                                            cpu_backend)
+    ref_grads = custom_ops.windowed_attention_bwd_op(go, q, k, v, ref_out, ref_lse,
+                                                     *grid.args, 0.3, cpu_backend)
+    assert torch.equal(out, ref_out) and torch.equal(lse, ref_lse)
+    for a, b in zip(grads, ref_grads, strict=True):
+        assert torch.equal(a, b)
+    no_grad = cdo.windowed_attention(q, k, v, grid, scale=0.3, backend=cpu_backend)
+    assert torch.equal(no_grad, ref_out)
 
 
 class _Pipeline(torch.nn.Module):
@@ -64,7 +81,7 @@ class _Pipeline(torch.nn.Module):
         self.proj = torch.nn.Linear(8, 3 * 8)
 
     def forward(self, points, image_id, x):
-        grid = cdo.build_grid(points, image_id, n_theta=24, n_h=6, n_frames=1, backend=self.backend)
+        grid = cdo.build_grid(points, image_id, n_theta=24, n_h=6, backend=self.backend)
         q, k, v = self.proj(x).reshape(x.shape[0], 3, 2, 4).unbind(1)
         return cdo.windowed_attention(q, k, v, grid, backend=self.backend)
 
@@ -74,13 +91,106 @@ def test_torch_compile_fullgraph(cpu_backend):
     pts = torch.randn(300, 3, generator=g) * 4
     img = torch.randint(0, 3, (300,), generator=g)
     x = torch.randn(300, 8, generator=g, requires_grad=True)
+    go = torch.randn(300, 2, 4, generator=g)
     model = _Pipeline(cpu_backend)
     eager = model(pts, img, x)
+    (eager_grad,) = torch.autograd.grad(eager, x, go)
     compiled = torch.compile(model, fullgraph=True, backend="aot_eager")
     out = compiled(pts, img, x)
-    torch.testing.assert_close(out, eager)
-    out.sum().backward()
-    assert x.grad is not None and x.grad.abs().sum() > 0
+    (grad,) = torch.autograd.grad(out, x, go)
+    torch.testing.assert_close(out, eager, rtol=0, atol=0)
+    torch.testing.assert_close(grad, eager_grad, rtol=0, atol=0)
+    assert eager_grad.abs().sum() > 0
+
+
+def test_public_attention_without_grad_takes_no_autograd_node(cpu_backend):
+    grid = random_rig_grid(120, 3, 1, backend=cpu_backend)
+    q, k, v = (torch.randn(120, 2, 4, dtype=torch.float64) for _ in range(3))
+    out = cdo.windowed_attention(q, k, v, grid, backend=cpu_backend)
+    assert out.grad_fn is None
+    q.requires_grad_(True)
+    with torch.no_grad():
+        assert cdo.windowed_attention(q, k, v, grid, backend=cpu_backend).grad_fn is None
+    assert cdo.windowed_attention(q, k, v, grid, backend=cpu_backend).grad_fn is not None
+
+
+def test_no_private_torch_c_calls_in_the_package():
+    hits = [
+        f"{path.relative_to(ROOT)}:{n}"
+        for path in (ROOT / "crossdepth_ops").rglob("*.py")
+        for n, line in enumerate(path.read_text().splitlines(), 1)
+        if "torch._C." in line or "from torch._C" in line
+    ]
+    assert hits == []
+
+
+def _cuda_schemas() -> dict[str, str]:
+    """The cuda_* schemas of csrc/register.cpp, by operator name."""
+    text = (ROOT / "csrc" / "register.cpp").read_text()
+    schemas = {}
+    literal = r'"(?:[^"\\]|\\.)*"'
+    for call in re.findall(rf"m\.def\(\s*((?:{literal}\s*)+)", text):
+        parts = re.findall(r'"((?:[^"\\]|\\.)*)"', call)
+        schema = "".join(parts).replace('\\"', '"')
+        schemas[schema.split("(", 1)[0]] = schema
+    return schemas
+
+
+# Arguments of each kernel function of docs/backends.md (the schemas may add defaulted ones).
+_CONTRACT_ARGS = {
+    "cuda_cylinder_bin": 7,
+    "cuda_bucket_sort": 2,
+    "cuda_window_neighbors": 8,
+    "cuda_windowed_attention_fwd": 12,
+    "cuda_windowed_attention_bwd": 15,
+}
+
+
+def _reference_kernel(name: str):
+    fn = getattr(torch_ref, name.removeprefix("cuda_"))
+    n_args = _CONTRACT_ARGS[name]
+    return lambda *args: fn(*args[:n_args])
+
+
+def test_cuda_fakes_cover_the_extension_schemas():
+    schemas = _cuda_schemas()
+    assert set(custom_ops.CUDA_FAKES) <= set(schemas)
+
+
+@pytest.mark.skipif(
+    hasattr(torch.ops.crossdepth_ops, "cuda_bucket_sort"),
+    reason="the extension is loaded: its own schemas are registered (tested on CUDA)",
+)
+def test_cuda_fakes_pass_opcheck_with_the_extension_schemas():
+    """The fake kernels registered for the extension's operators, checked against the
+    extension's own schemas with the torch reference standing in for the CUDA kernels."""
+    schemas = _cuda_schemas()
+    lib = torch.library.Library("crossdepth_ops", "FRAGMENT")
+    try:
+        for name in custom_ops.CUDA_FAKES:
+            lib.define(schemas[name])
+            lib.impl(name, _reference_kernel(name), "CPU")
+        registered = custom_ops.register_cuda_fakes(lib)
+        assert registered == list(custom_ops.CUDA_FAKES)
+        ops = torch.ops.crossdepth_ops
+        pts = torch.randn(120, 3, dtype=torch.float64) * 4
+        frame = torch.randint(0, 2, (120,))
+        valid = torch.ones(120, dtype=torch.bool)
+        torch.library.opcheck(ops.cuda_cylinder_bin, (pts, frame, valid, None, 2, 12, 4))
+        cell, _ = ops.cuda_cylinder_bin(pts, frame, valid, None, 2, 12, 4)
+        torch.library.opcheck(ops.cuda_bucket_sort, (cell, 2 * 12 * 4))
+        order, offsets, _ = ops.cuda_bucket_sort(cell, 2 * 12 * 4)
+        image_id = torch.randint(0, 3, (120,))
+        grid = (cell, image_id, order, offsets, 12, 4, 3, True)
+        torch.library.opcheck(ops.cuda_window_neighbors, grid)
+        q, k, v = (torch.randn(120, 2, 4, dtype=torch.float64) for _ in range(3))
+        torch.library.opcheck(ops.cuda_windowed_attention_fwd, (q, k, v, *grid, 0.5))
+        out, lse = ops.cuda_windowed_attention_fwd(q, k, v, *grid, 0.5)
+        torch.library.opcheck(
+            ops.cuda_windowed_attention_bwd, (torch.randn_like(q), q, k, v, out, lse, *grid, 0.5)
+        )
+    finally:
+        lib._destroy()
 
 
 def test_build_grid_from_point_maps_packs_b_n_i_j(cpu_backend):
@@ -108,71 +218,4 @@ def test_grid_fields(cpu_backend):
     assert int(grid.max_occupancy) == int(grid.offsets.diff().max())
     assert torch.equal(grid.valid, grid.cell >= 0)
     assert grid.h_range.shape == (2, 2)
-
-
-def _public_fwd_bwd(backend: str, seed: int) -> tuple[torch.Tensor, ...]:
-    """Grid, attention output and gradients through the public functions."""
-    g = torch.Generator().manual_seed(seed)
-    points = torch.randn(300, 3, generator=g, dtype=torch.float64) * 3
-    image_id = torch.randint(0, 3, (300,), generator=g)
-    grid = cdo.build_grid(points, image_id, n_theta=24, n_h=6, backend=backend)
-    q, k, v = (
-        torch.randn(300, 2, 8, generator=g, dtype=torch.float64, requires_grad=True)
-        for _ in range(3)
-    )
-    out, lse = cdo.windowed_attention(q, k, v, grid, return_lse=True, backend=backend)
-    grads = torch.autograd.grad(out, (q, k, v), torch.randn(out.shape, generator=g,
-                                                              dtype=out.dtype))
-    return grid.cell, grid.order, grid.offsets, grid.h_range, out, lse, *grads
-
-
-def test_plain_eager_path_is_bit_identical_to_the_custom_ops(cpu_backend, monkeypatch):
-    """The public functions' direct eager path (no custom-op layer) and the custom ops give
-    the same grid, outputs and gradients, bit for bit."""
-    direct = _public_fwd_bwd(cpu_backend, 3)
-    monkeypatch.setattr(custom_ops, "plain_eager", lambda *tensors: False)
-    through_ops = _public_fwd_bwd(cpu_backend, 3)
-    for a, b in zip(direct, through_ops, strict=True):
-        assert torch.equal(a, b)
-
-
-def test_plain_eager_only_without_modes_tracing_or_subclasses():
-    t = torch.zeros(3)
-    assert custom_ops.plain_eager(t, None, torch.nn.Parameter(torch.zeros(2)))
-    assert not custom_ops.plain_eager(torch.zeros(3, device="meta"))
-    with torch.device("cpu"):  # a torch function mode
-        assert not custom_ops.plain_eager(t)
-    from torch._subclasses.fake_tensor import FakeTensorMode
-
-    with FakeTensorMode() as mode:
-        assert not custom_ops.plain_eager(t)
-        fake = mode.from_tensor(t)
-    assert not custom_ops.plain_eager(fake)
-    seen = []
-
-    @torch.compile(backend="eager", fullgraph=True)
-    def traced(x):
-        seen.append(custom_ops.plain_eager(x))
-        return x + 1
-
-    traced(t)
-    assert seen == [False]
-    inside = []
-
-    def loss(x):
-        inside.append(custom_ops.plain_eager(x))
-        return x.sum()
-
-    torch.func.grad(loss)(t)
-    assert inside == [False]
-
-
-def test_public_attention_without_grad_takes_no_autograd_node(cpu_backend):
-    grid = random_rig_grid(120, 3, 1, backend=cpu_backend)
-    q, k, v = (torch.randn(120, 2, 4, dtype=torch.float64) for _ in range(3))
-    out = cdo.windowed_attention(q, k, v, grid, backend=cpu_backend)
-    assert out.grad_fn is None
-    q.requires_grad_(True)
-    with torch.no_grad():
-        assert cdo.windowed_attention(q, k, v, grid, backend=cpu_backend).grad_fn is None
-    assert cdo.windowed_attention(q, k, v, grid, backend=cpu_backend).grad_fn is not None
+    assert tuple(grid.args) == grid_args(grid)

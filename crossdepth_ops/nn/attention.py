@@ -2,7 +2,7 @@
 
 A drop-in module for surround-view networks: every token of one camera image attends to the
 tokens of the *other* images of its rig snapshot that fall into its cylinder window
-(SPEC.md sections 1-4). Conventions follow ``torch.nn.MultiheadAttention`` and NATTEN's
+(docs/spec.md sections 1-4). Conventions follow ``torch.nn.MultiheadAttention`` and NATTEN's
 modules: ``dim``, ``num_heads``, ``qkv_bias``, ``proj_drop``, ``extra_repr``.
 """
 
@@ -38,7 +38,8 @@ class CrossImageAttention(nn.Module):
         qkv_bias: learn biases of the Q/K/V projections.
         proj_drop: dropout probability after the output projection.
         exclude_same_image: the grid's candidate rule when built from ``points``.
-        backend: "auto", "cuda", "warp" or "torch", for building the grid and the attention.
+        backend: "auto", "cuda", "triton", "warp" or "torch", for building the grid and the
+            attention.
 
     ``window``, ``n_theta``, ``n_h`` and ``exclude_same_image`` only apply when the module
     builds the grid itself; a ``grid`` passed to ``forward`` carries its own settings, so one
@@ -97,7 +98,9 @@ class CrossImageAttention(nn.Module):
                 to build the grid from; give exactly one of ``grid`` and ``points``.
 
         Returns:
-            (B, N, F, Hp, Wp) tensor of x's dtype (contiguous).
+            (B, N, F, Hp, Wp) tensor (contiguous) of x's dtype, or of the autocast dtype
+            under ``torch.autocast`` (the projections and the attention run in it, see
+            ``crossdepth_ops.windowed_attention``).
         """
         if not isinstance(x, torch.Tensor) or not x.is_floating_point():
             raise TypeError(f"x must be a floating torch.Tensor, got {getattr(x, 'dtype', x)!r}")

@@ -1,264 +1,267 @@
-"""The ``crossdepth_ops::`` custom ops: one per kernel, a ``backend`` argument picks the code.
+"""The ``crossdepth_ops::`` operators: one per kernel, each defined once.
 
-Each op has a fake (meta) implementation, so ``torch.compile`` traces it and
-``torch.library.opcheck`` passes; ``windowed_attention`` has its backward registered with
-``register_autograd``. The backend name reaching these ops is already resolved ("torch",
-"cuda" or "warp"); inputs are already validated by ``crossdepth_ops.checks``.
+Every kernel of docs/backends.md is one operator, defined with the low-level torch.library
+API (``Library.define``, one ``CompositeExplicitAutograd`` implementation for every device,
+a fall-through at the Autograd key, ``register_fake``); its trailing ``str backend``
+argument names the resolved backend module that runs it. The
+public functions always call these operators, in eager mode, under torch.compile and
+torch.export alike, so there is one path from a public call to its kernel. The attention's
+gradient is :class:`WindowedAttention`, one autograd.Function around the forward and the
+backward operators.
 
-The public functions call the ops through :func:`cylinder_bin`, :func:`bucket_sort` and
-:func:`windowed_attention` below. In plain eager mode (:func:`plain_eager`) these skip the
-custom-op layer and call the same backend code directly (with an autograd.Function holding
-the same backward), because a custom op costs about 60 us of host time per call in eager
-mode (schema handling in torch.library) against about 5 us for the direct call; everywhere
-else (torch.compile, export, fake or meta tensors, tensor subclasses, torch function and
-dispatch modes) they go through the ops. Both paths run the same kernels on the same
-arguments, so the results are bit-identical.
+The implementations run the kernels without grad mode (an operator called directly on
+tensors that require grad returns outputs without a graph; :class:`WindowedAttention` is the
+differentiable form) and without autocast: each backend computes in the precision
+docs/spec.md section 4 fixes for the inputs' dtype (the public function has cast the inputs
+to the autocast dtype already).
+
+The operators of the CUDA extension (``crossdepth_ops::cuda_*``, csrc/register.cpp) get
+their fake implementations here as well, so they trace on their own (:func:`register_cuda_fakes`).
 """
 
 from __future__ import annotations
+
+import contextlib
+from collections.abc import Callable
+from typing import Any
 
 import torch
 from torch import Tensor
 
 from .registry import kernels
 
-_PLAIN_TENSOR_TYPES = (Tensor, torch.nn.Parameter)
+LIB = torch.library.Library("crossdepth_ops", "FRAGMENT")
+
+_GRID = "Tensor cell, Tensor image_id, Tensor order, Tensor offsets, int n_theta, int n_h, " \
+        "int window, bool exclude_same_image"
+SCHEMAS = {
+    "cylinder_bin": "cylinder_bin(Tensor points, Tensor frame_id, Tensor valid, "
+                    "Tensor? h_range, SymInt n_frames, int n_theta, int n_h, str backend) "
+                    "-> (Tensor, Tensor)",
+    "bucket_sort": "bucket_sort(Tensor cell, SymInt n_cells, str backend) "
+                   "-> (Tensor, Tensor, Tensor)",
+    "window_neighbors": f"window_neighbors({_GRID}, str backend) -> (Tensor, Tensor)",
+    "windowed_attention_fwd": f"windowed_attention_fwd(Tensor q, Tensor k, Tensor v, {_GRID}, "
+                              "float scale, str backend) -> (Tensor, Tensor)",
+    "windowed_attention_bwd": "windowed_attention_bwd(Tensor grad_out, Tensor q, Tensor k, "
+                              f"Tensor v, Tensor out, Tensor lse, {_GRID}, float scale, "
+                              "str backend) -> (Tensor, Tensor, Tensor)",
+}
 
 
-def plain_eager(*tensors: Tensor | None) -> bool:
-    """True when a call may bypass the custom-op layer: not being traced (torch.compile,
-    export), no torch.func transform (grad, vmap, ...), no torch function or dispatch mode
-    active (a ``with torch.device(...)`` block counts as one), and every tensor a plain (or
-    Parameter) tensor that is not on the meta device."""
-    if torch.compiler.is_compiling() or torch._C._are_functorch_transforms_active():
-        return False
-    if torch._C._len_torch_function_stack() or torch._C._len_torch_dispatch_stack():
-        return False
-    return all(
-        t is None or (type(t) in _PLAIN_TENSOR_TYPES and not t.is_meta) for t in tensors
-    )
+_NO_CHANGE = contextlib.nullcontext()
 
 
-def _lse_dtype(dtype: torch.dtype) -> torch.dtype:
+def _kernel_mode(t: Tensor) -> contextlib.AbstractContextManager:
+    """Grad mode and autocast off for ``t``'s device type while a kernel runs: the operators
+    are not differentiable themselves (WindowedAttention is), and each backend computes in
+    its own precision."""
+    device_type = t.device.type
+    if not torch.is_autocast_enabled(device_type):
+        # Inside WindowedAttention grad mode is off already.
+        return torch.no_grad() if torch.is_grad_enabled() else _NO_CHANGE
+    stack = contextlib.ExitStack()
+    stack.enter_context(torch.no_grad())
+    stack.enter_context(torch.autocast(device_type, enabled=False))
+    return stack
+
+
+def lse_dtype(dtype: torch.dtype) -> torch.dtype:
+    """The lse dtype of the attention for q's dtype (docs/spec.md section 4)."""
     return torch.float64 if dtype == torch.float64 else torch.float32
 
 
-@torch.library.custom_op("crossdepth_ops::cylinder_bin", mutates_args=())
-def cylinder_bin_op(
-    points: Tensor,
-    frame_id: Tensor,
-    valid: Tensor,
-    h_range: Tensor | None,
-    n_frames: int,
-    n_theta: int,
-    n_h: int,
-    backend: str,
+def _cylinder_bin(
+    points: Tensor, frame_id: Tensor, valid: Tensor, h_range: Tensor | None, n_frames: int,
+    n_theta: int, n_h: int, backend: str,
 ) -> tuple[Tensor, Tensor]:
-    """(T, 3) points -> cell (T,) int64, h_range (n_frames, 2)."""
-    return _cylinder_bin(points, frame_id, valid, h_range, n_frames, n_theta, n_h, backend)
-
-
-def _cylinder_bin(points, frame_id, valid, h_range, n_frames, n_theta, n_h, backend):
-    cell, h_out = kernels(backend).cylinder_bin(
-        points, frame_id, valid, h_range, n_frames, n_theta, n_h
-    )
-    # A custom op may not return one of its inputs.
+    with _kernel_mode(points):
+        cell, h_out = kernels(backend).cylinder_bin(
+            points, frame_id, valid, h_range, n_frames, n_theta, n_h
+        )
+    # An operator's outputs may not alias its inputs; a given h_range comes back as is.
     return cell, (h_out.clone() if h_out is h_range else h_out)
 
 
-def cylinder_bin(
-    points: Tensor,
-    frame_id: Tensor,
-    valid: Tensor,
-    h_range: Tensor | None,
-    n_frames: int,
-    n_theta: int,
-    n_h: int,
-    backend: str,
+def _bucket_sort(cell: Tensor, n_cells: int, backend: str) -> tuple[Tensor, Tensor, Tensor]:
+    with _kernel_mode(cell):
+        return kernels(backend).bucket_sort(cell, n_cells)
+
+
+def _window_neighbors(
+    cell: Tensor, image_id: Tensor, order: Tensor, offsets: Tensor, n_theta: int, n_h: int,
+    window: int, exclude_same_image: bool, backend: str,
 ) -> tuple[Tensor, Tensor]:
-    """The ``cylinder_bin`` op, or its body directly in plain eager mode."""
-    if plain_eager(points, frame_id, valid, h_range):
-        return _cylinder_bin(points, frame_id, valid, h_range, n_frames, n_theta, n_h, backend)
-    return cylinder_bin_op(points, frame_id, valid, h_range, n_frames, n_theta, n_h, backend)
+    with _kernel_mode(cell):
+        return kernels(backend).window_neighbors(
+            cell, image_id, order, offsets, n_theta, n_h, window, exclude_same_image
+        )
 
 
-@cylinder_bin_op.register_fake
-def _(points, frame_id, valid, h_range, n_frames, n_theta, n_h, backend):
+def _windowed_attention_fwd(
+    q: Tensor, k: Tensor, v: Tensor, cell: Tensor, image_id: Tensor, order: Tensor,
+    offsets: Tensor, n_theta: int, n_h: int, window: int, exclude_same_image: bool,
+    scale: float, backend: str,
+) -> tuple[Tensor, Tensor]:
+    with _kernel_mode(q):
+        return kernels(backend).windowed_attention_fwd(
+            q, k, v, cell, image_id, order, offsets, n_theta, n_h, window, exclude_same_image,
+            scale,
+        )
+
+
+def _windowed_attention_bwd(
+    grad_out: Tensor, q: Tensor, k: Tensor, v: Tensor, out: Tensor, lse: Tensor, cell: Tensor,
+    image_id: Tensor, order: Tensor, offsets: Tensor, n_theta: int, n_h: int, window: int,
+    exclude_same_image: bool, scale: float, backend: str,
+) -> tuple[Tensor, Tensor, Tensor]:
+    with _kernel_mode(q):
+        return kernels(backend).windowed_attention_bwd(
+            grad_out, q, k, v, out, lse, cell, image_id, order, offsets, n_theta, n_h, window,
+            exclude_same_image, scale,
+        )
+
+
+# Fake (meta) kernels: output shapes and dtypes only. The CUDA extension's operators share
+# them, so they take any trailing arguments.
+def _fake_cylinder_bin(
+    points: Tensor, frame_id: Tensor, valid: Tensor, h_range: Tensor | None, n_frames: int,
+    *rest: object,
+) -> tuple[Tensor, Tensor]:
     cell = points.new_empty((points.shape[0],), dtype=torch.int64)
     return cell, points.new_empty((n_frames, 2))
 
 
-@torch.library.custom_op("crossdepth_ops::bucket_sort", mutates_args=())
-def bucket_sort_op(cell: Tensor, n_cells: int, backend: str) -> tuple[Tensor, Tensor, Tensor]:
-    """cell (T,) -> order (T,), offsets (n_cells + 1,), max_occupancy () int64."""
-    return kernels(backend).bucket_sort(cell, n_cells)
+def _fake_bucket_sort(cell: Tensor, n_cells: int, *rest: object) -> tuple[Tensor, Tensor, Tensor]:
+    return torch.empty_like(cell), cell.new_empty((n_cells + 1,)), cell.new_empty(())
 
 
-@bucket_sort_op.register_fake
-def _(cell, n_cells, backend):
-    return (
-        torch.empty_like(cell),
-        cell.new_empty((n_cells + 1,)),
-        cell.new_empty(()),
-    )
-
-
-def bucket_sort(cell: Tensor, n_cells: int, backend: str) -> tuple[Tensor, Tensor, Tensor]:
-    """The ``bucket_sort`` op, or its body directly in plain eager mode."""
-    if plain_eager(cell):
-        return kernels(backend).bucket_sort(cell, n_cells)
-    return bucket_sort_op(cell, n_cells, backend)
-
-
-@torch.library.custom_op("crossdepth_ops::window_neighbors", mutates_args=())
-def window_neighbors_op(
-    cell: Tensor,
-    image_id: Tensor,
-    order: Tensor,
-    offsets: Tensor,
-    n_theta: int,
-    n_h: int,
-    window: int,
-    exclude_same_image: bool,
-    backend: str,
-) -> tuple[Tensor, Tensor]:
-    """-> nbr_offsets (T + 1,), nbr_index (nnz,) int64."""
-    return kernels(backend).window_neighbors(
-        cell, image_id, order, offsets, n_theta, n_h, window, exclude_same_image
-    )
-
-
-@window_neighbors_op.register_fake
-def _(cell, image_id, order, offsets, n_theta, n_h, window, exclude_same_image, backend):
+def _fake_window_neighbors(cell: Tensor, *rest: object) -> tuple[Tensor, Tensor]:
     nnz = torch.library.get_ctx().new_dynamic_size()
     return cell.new_empty((cell.shape[0] + 1,)), cell.new_empty((nnz,))
 
 
-@torch.library.custom_op("crossdepth_ops::windowed_attention", mutates_args=())
-def windowed_attention_op(
-    q: Tensor,
-    k: Tensor,
-    v: Tensor,
-    cell: Tensor,
-    image_id: Tensor,
-    order: Tensor,
-    offsets: Tensor,
-    n_theta: int,
-    n_h: int,
-    window: int,
-    exclude_same_image: bool,
-    scale: float,
-    backend: str,
+def _fake_windowed_attention_fwd(
+    q: Tensor, k: Tensor, v: Tensor, *rest: object
 ) -> tuple[Tensor, Tensor]:
-    """q, k, v (T, H, C) -> out (T, H, C), lse (T, H)."""
-    return kernels(backend).windowed_attention_fwd(
-        q, k, v, cell, image_id, order, offsets, n_theta, n_h, window, exclude_same_image, scale
-    )
+    return torch.empty_like(q), q.new_empty(q.shape[:2], dtype=lse_dtype(q.dtype))
 
 
-@windowed_attention_op.register_fake
-def _(q, k, v, cell, image_id, order, offsets, n_theta, n_h, window, exclude, scale, backend):
-    return torch.empty_like(q), q.new_empty(q.shape[:2], dtype=_lse_dtype(q.dtype))
-
-
-@torch.library.custom_op("crossdepth_ops::windowed_attention_backward", mutates_args=())
-def windowed_attention_backward_op(
-    grad_out: Tensor,
-    q: Tensor,
-    k: Tensor,
-    v: Tensor,
-    out: Tensor,
-    lse: Tensor,
-    cell: Tensor,
-    image_id: Tensor,
-    order: Tensor,
-    offsets: Tensor,
-    n_theta: int,
-    n_h: int,
-    window: int,
-    exclude_same_image: bool,
-    scale: float,
-    backend: str,
+def _fake_windowed_attention_bwd(
+    grad_out: Tensor, q: Tensor, k: Tensor, v: Tensor, *rest: object
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """-> dq, dk, dv (T, H, C)."""
-    return kernels(backend).windowed_attention_bwd(
-        grad_out, q, k, v, out, lse, cell, image_id, order, offsets,
-        n_theta, n_h, window, exclude_same_image, scale,
-    )
-
-
-@windowed_attention_backward_op.register_fake
-def _(grad_out, q, k, v, out, lse, cell, image_id, order, offsets, *args):
     return torch.empty_like(q), torch.empty_like(k), torch.empty_like(v)
 
 
-def _setup_context(ctx, inputs, output) -> None:
-    q, k, v, cell, image_id, order, offsets, n_theta, n_h, window, exclude, scale, backend = inputs
-    out, lse = output
-    ctx.save_for_backward(q, k, v, out, lse, cell, image_id, order, offsets)
-    ctx.params = (n_theta, n_h, window, exclude, scale, backend)
-    ctx.mark_non_differentiable(lse)
-    # lse has no gradient: skip autograd's zero fill of grad_lse before every backward.
-    ctx.set_materialize_grads(False)
+IMPLS: dict[str, tuple[Callable[..., Any], Callable[..., Any]]] = {
+    "cylinder_bin": (_cylinder_bin, _fake_cylinder_bin),
+    "bucket_sort": (_bucket_sort, _fake_bucket_sort),
+    "window_neighbors": (_window_neighbors, _fake_window_neighbors),
+    "windowed_attention_fwd": (_windowed_attention_fwd, _fake_windowed_attention_fwd),
+    "windowed_attention_bwd": (_windowed_attention_bwd, _fake_windowed_attention_bwd),
+}
+
+for _name, (_impl, _fake) in IMPLS.items():
+    LIB.define(SCHEMAS[_name])
+    # One implementation for every device: the backend argument picks the code.
+    LIB.impl(_name, _impl, "CompositeExplicitAutograd")
+    # Not differentiable as operators (WindowedAttention is the differentiable form): autograd
+    # passes through without the not-implemented fallback's graph and warning.
+    LIB.impl(_name, torch.library.fallthrough_kernel, "Autograd")
+    torch.library.register_fake(f"crossdepth_ops::{_name}", _fake, lib=LIB)
+
+cylinder_bin_op = torch.ops.crossdepth_ops.cylinder_bin.default
+bucket_sort_op = torch.ops.crossdepth_ops.bucket_sort.default
+window_neighbors_op = torch.ops.crossdepth_ops.window_neighbors.default
+windowed_attention_fwd_op = torch.ops.crossdepth_ops.windowed_attention_fwd.default
+windowed_attention_bwd_op = torch.ops.crossdepth_ops.windowed_attention_bwd.default
 
 
-def _backward(ctx, grad_out, grad_lse):
-    """The backward of windowed_attention_op and of _EagerWindowedAttention: the backward op,
-    or its backend call directly in plain eager mode."""
-    if grad_out is None:
-        return (None,) * 13
-    q, k, v, out, lse, cell, image_id, order, offsets = ctx.saved_tensors
-    n_theta, n_h, window, exclude, scale, backend = ctx.params
-    args = (grad_out.contiguous(), q, k, v, out, lse, cell, image_id, order, offsets,
-            n_theta, n_h, window, exclude, scale, backend)
-    if plain_eager(*args[:10]):
-        dq, dk, dv = kernels(backend).windowed_attention_bwd(*args[:-1])
-    else:
-        dq, dk, dv = windowed_attention_backward_op(*args)
-    return dq, dk, dv, None, None, None, None, None, None, None, None, None, None
+# The CUDA extension's operators take the kernel functions' arguments (no backend name).
+CUDA_FAKES: dict[str, Callable[..., Any]] = {
+    "cuda_cylinder_bin": _fake_cylinder_bin,
+    "cuda_bucket_sort": _fake_bucket_sort,
+    "cuda_window_neighbors": _fake_window_neighbors,
+    "cuda_windowed_attention_fwd": _fake_windowed_attention_fwd,
+    "cuda_windowed_attention_bwd": _fake_windowed_attention_bwd,
+}
 
 
-windowed_attention_op.register_autograd(_backward, setup_context=_setup_context)
+def register_cuda_fakes(lib: torch.library.Library) -> list[str]:
+    """Register the fake implementations of the CUDA extension's operators that exist.
+
+    Args:
+        lib: the library holding the registrations (they last as long as it does).
+
+    Returns:
+        The names registered (none where the extension is not loaded).
+    """
+    done = []
+    for name, fake in CUDA_FAKES.items():
+        if hasattr(torch.ops.crossdepth_ops, name):
+            torch.library.register_fake(f"crossdepth_ops::{name}", fake, lib=lib)
+            done.append(name)
+    return done
 
 
-class _EagerWindowedAttention(torch.autograd.Function):
-    """windowed_attention_op's forward and backward without the custom-op layer (plain eager
-    mode only): the same backend calls, the same saved tensors and the same gradients.
-    (forward takes ctx itself: a separate setup_context makes every apply bind its arguments
-    through inspect.signature, about 50 us.)"""
+try:
+    from crossdepth_ops import _C  # noqa: F401  (the import registers the cuda_* operators)
+except ImportError:  # no extension: nothing to register
+    pass
+CUDA_LIB = torch.library.Library("crossdepth_ops", "FRAGMENT")
+register_cuda_fakes(CUDA_LIB)
+
+
+class _DoubleBackwardError(torch.autograd.Function):
+    """Identity on the gradients whose own backward raises: a second derivative through the
+    attention (``create_graph=True``, then a gradient of the gradients) fails clearly, on
+    every backend, instead of giving zero or NaN."""
 
     @staticmethod
-    def forward(ctx, *inputs):
-        output = kernels(inputs[-1]).windowed_attention_fwd(*inputs[:-1])
-        _setup_context(ctx, inputs, output)
-        return output
+    def forward(ctx, anchor: Tensor, *grads: Tensor) -> tuple[Tensor, ...]:
+        # anchor (an input that requires grad) makes every output require grad.
+        return tuple(g.detach() for g in grads)
+
+    @staticmethod
+    def backward(ctx, *grad_grads: Tensor) -> None:
+        raise RuntimeError(
+            "crossdepth_ops.windowed_attention: double backward is not supported (its "
+            "backward is not differentiable); use first-order gradients only"
+        )
+
+
+class WindowedAttention(torch.autograd.Function):
+    """out, lse = windowed_attention_fwd(...), differentiable in q, k and v.
+
+    Args of apply: q, k, v (T, H, C) contiguous, the :class:`~crossdepth_ops.grid.GridArgs`
+    fields, scale, backend (resolved). lse is not differentiable.
+    """
+
+    @staticmethod
+    def forward(ctx, q, k, v, cell, image_id, order, offsets, n_theta, n_h, window, exclude,
+                scale, backend):
+        out, lse = windowed_attention_fwd_op(
+            q, k, v, cell, image_id, order, offsets, n_theta, n_h, window, exclude, scale,
+            backend,
+        )
+        ctx.save_for_backward(q, k, v, out, lse, cell, image_id, order, offsets)
+        ctx.params = (n_theta, n_h, window, exclude, scale, backend)
+        ctx.mark_non_differentiable(lse)
+        # lse has no gradient: skip autograd's zero fill of grad_lse before every backward.
+        ctx.set_materialize_grads(False)
+        return out, lse
 
     @staticmethod
     def backward(ctx, grad_out, grad_lse):
-        return _backward(ctx, grad_out, grad_lse)
-
-
-def windowed_attention(
-    q: Tensor,
-    k: Tensor,
-    v: Tensor,
-    cell: Tensor,
-    image_id: Tensor,
-    order: Tensor,
-    offsets: Tensor,
-    n_theta: int,
-    n_h: int,
-    window: int,
-    exclude_same_image: bool,
-    scale: float,
-    backend: str,
-) -> tuple[Tensor, Tensor]:
-    """The ``windowed_attention`` op (with its autograd), or the same forward and backward
-    through an autograd.Function in plain eager mode."""
-    args = (q, k, v, cell, image_id, order, offsets, n_theta, n_h, window, exclude_same_image,
-            scale, backend)
-    if not plain_eager(q, k, v, cell, image_id, order, offsets):
-        return windowed_attention_op(*args)
-    if torch.is_grad_enabled() and (q.requires_grad or k.requires_grad or v.requires_grad):
-        return _EagerWindowedAttention.apply(*args)
-    return kernels(backend).windowed_attention_fwd(*args[:-1])
+        if grad_out is None:
+            return (None,) * 13
+        q, k, v, out, lse, cell, image_id, order, offsets = ctx.saved_tensors
+        with torch.no_grad():
+            grads = windowed_attention_bwd_op(
+                grad_out.contiguous(), q, k, v, out, lse, cell, image_id, order, offsets,
+                *ctx.params,
+            )
+        if torch.is_grad_enabled():  # create_graph=True: make a second derivative fail
+            anchor = next(t for t in (q, k, v) if t.requires_grad)
+            grads = _DoubleBackwardError.apply(anchor, *grads)
+        return (*grads, *(None,) * 10)

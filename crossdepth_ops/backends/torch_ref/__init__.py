@@ -1,4 +1,4 @@
-"""Pure-torch reference backend: the readable statement of SPEC.md and the oracle.
+"""Pure-torch reference backend: the readable statement of docs/spec.md and the oracle.
 
 Vectorised torch that runs on CPU and CUDA tensors. It may synchronise with the host (it
 reads candidate counts to size its chunks). Attention work is split into chunks of queries

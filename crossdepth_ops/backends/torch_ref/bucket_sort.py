@@ -1,4 +1,4 @@
-"""bucket_sort, pure torch (SPEC.md section 2)."""
+"""bucket_sort, pure torch (docs/spec.md section 2)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""cylinder_bin, pure torch (SPEC.md section 1)."""
+"""cylinder_bin, pure torch (docs/spec.md section 1)."""
 
 from __future__ import annotations
 
@@ -113,9 +113,10 @@ def frame_h_range(h: Tensor, ok: Tensor, frame_id: Tensor, n_frames: int) -> Ten
     Returns:
         (n_frames, 2) in h's dtype. min/max are exact, so the result is deterministic.
     """
-    inf = torch.tensor(float("inf"), dtype=h.dtype, device=h.device)
-    h_lo = torch.where(ok, h, inf)
-    h_hi = torch.where(ok, h, -inf)
+    # Python scalars, not torch.tensor(...): a host-to-device copy would break CUDA graph
+    # capture and count as a synchronisation.
+    h_lo = torch.where(ok, h, math.inf)
+    h_hi = torch.where(ok, h, -math.inf)
     lo = torch.full((n_frames,), float("inf"), dtype=h.dtype, device=h.device)
     hi = torch.full((n_frames,), float("-inf"), dtype=h.dtype, device=h.device)
     lo = lo.scatter_reduce(0, frame_id, h_lo, reduce="amin", include_self=True)

@@ -1,4 +1,4 @@
-"""The window relation of SPEC.md section 3, as padded candidate blocks in canonical order.
+"""The window relation of docs/spec.md section 3, as padded candidate blocks in canonical order.
 
 Shared by window_neighbors and both attention passes: the forward walks a query's window,
 the backward walks a key's window (the relation is symmetric), with the same code.

@@ -1,4 +1,4 @@
-"""window_neighbors, pure torch: explicit CSR candidate lists (SPEC.md section 3)."""
+"""window_neighbors, pure torch: explicit CSR candidate lists (docs/spec.md section 3)."""
 
 from __future__ import annotations
 

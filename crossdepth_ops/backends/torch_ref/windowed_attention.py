@@ -1,4 +1,4 @@
-"""windowed_attention forward and backward, pure torch (SPEC.md section 4).
+"""windowed_attention forward and backward, pure torch (docs/spec.md section 4).
 
 Each chunk gathers a padded (Q, M, H, C) block of its queries' candidates in canonical
 order and reduces over M: the same inputs give the same chunks and the same reduction
