@@ -5,33 +5,19 @@
 Times bin + sort, attention fwd, bwd, fwd+bwd, the whole pipeline eagerly, through the
 public API, and replayed from a CUDA graph, and dense flash SDPA fwd+bwd on the same q, k, v;
 and the two forward kernels side by side (``fwd_warp_ms``: lane groups per (query, head);
-``fwd_tiled_ms``: block per (cell, head) on tensor cores), forced with CROSSDEPTH_OPS_CUDA_FWD,
-and the two backward kernels likewise (``bwd_warp_ms``, ``bwd_tiled_ms``; CROSSDEPTH_OPS_CUDA_BWD);
-below 1M also the warp kernels with the narrow lane choice (``fwd_warp_narrow_ms``,
-``bwd_warp_narrow_ms``; CROSSDEPTH_OPS_CUDA_LANES=narrow, a no-op in builds without the choice),
-the tiled kernels with one head per block (``fwd_tiled_h1_ms``, ``bwd_tiled_h1_ms``;
-CROSSDEPTH_OPS_CUDA_TILED_HEADS=1) and with strips of 1, 2, 4, 8 and 16 cells (``fwd_tiled_s4_ms``
-...; CROSSDEPTH_OPS_CUDA_TILED_STRIP), and in sorted space (``*_tiled_sorted_ms``,
-CROSSDEPTH_OPS_CUDA_TILED_SORTED=1; with one head per block ``*_tiled_sorted_h1_ms``), and
-with the warps per block forced (the tiled forward takes 8, or 4 where its strips are one
-cell, and the backward 4 by default): the forward with four (``fwd_tiled_w4_ms``;
-CROSSDEPTH_OPS_CUDA_TILED_WARPS=4), both with eight (``*_tiled_w8_ms``, their own automatic
-layout), and with eight and strips of 2 and 4 cells (``*_tiled_w8_s2_ms``,
-``*_tiled_w8_s4_ms``; CROSSDEPTH_OPS_CUDA_TILED_WARPS=8), and the tiled kernels with their staging
-pipelined (``*_tiled_pipe_ms``, with G = 4 forced ``*_tiled_pipe_h4_ms``, the forward with
-W = 4 forced ``fwd_tiled_pipe_w4_ms``; CROSSDEPTH_OPS_CUDA_TILED_PIPE=1) and with none
-(``*_tiled_plain_ms``; =0: the default pipelines the backward and the forward where S = 1).
-CUDA_TIMING_CONFIGS and CUDA_TIMING_VARIANTS pick subsets.
+``fwd_tiled_ms``: a block per (strip of cells, heads) on tensor cores), chosen with the raw
+ops' ``kernel`` argument, and the two backward kernels likewise (``bwd_warp_ms``,
+``bwd_tiled_ms``), each in its default configuration (csrc/cuda/layout.h).
+CUDA_TIMING_CONFIGS (comma-separated rig names) picks a subset of the configs.
 At 1M only the attention kernels are timed. The JSON is rewritten after every config.
 """
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import statistics
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F
@@ -41,6 +27,7 @@ from crossdepth_ops.backends import cuda as kernels
 from crossdepth_ops.rigs import make_rig
 
 N_THETA, N_H, WINDOW, HEADS, DIM = 360, 128, 5, 8, 48
+KERNELS = ("warp", "tiled")
 
 
 def bench(fn: Callable[[], object], iters: int = 200, warm: int = 20) -> float:
@@ -60,114 +47,48 @@ def bench(fn: Callable[[], object], iters: int = 200, warm: int = 20) -> float:
     return statistics.median(times)
 
 
-# Kernel variants timed side by side: name -> environment. "warp_narrow" is the warp kernel
-# with the narrow lane choice (CROSSDEPTH_OPS_CUDA_LANES=narrow; the same as "warp" in builds
-# without the wide lane groups); "tiled_h1" the tiled kernels with one head per block
-# (CROSSDEPTH_OPS_CUDA_TILED_HEADS=1, the block layout before change 6), "tiled_h2" with two
-# (the 1M forward's G before change 17).
-# "tiled_s<S>" the tiled kernels with strips of S cells (CROSSDEPTH_OPS_CUDA_TILED_STRIP=S;
-# "tiled" is the automatic width); "tiled_w4" / "tiled_w8*" with four / eight warps per block
-# (CROSSDEPTH_OPS_CUDA_TILED_WARPS; "tiled_w4" only in the forward, where it can differ from
-# "tiled": ONLY_IN); "tiled_pipe*" the tiled kernels with their staging pipelined
-# everywhere (CROSSDEPTH_OPS_CUDA_TILED_PIPE=1: their own layouts, G = 4 forced, and W = 4
-# forced in the forward only, the backward's default), "tiled_plain" nowhere (=0; by default
-# the backward passes and the forward where S = 1 pipeline it; "tiled_plain_s8" with S = 8).
-# CUDA_TIMING_VARIANTS (comma-separated names) times a subset; "warp" and "tiled" always run
-# (the relative differences compare them).
-ALL_VARIANTS = {
-    "warp": {},
-    "warp_narrow": {"CROSSDEPTH_OPS_CUDA_LANES": "narrow"},
-    "tiled": {},
-    "tiled_h1": {"CROSSDEPTH_OPS_CUDA_TILED_HEADS": "1"},
-    "tiled_h2": {"CROSSDEPTH_OPS_CUDA_TILED_HEADS": "2"},
-    **{f"tiled_s{s}": {"CROSSDEPTH_OPS_CUDA_TILED_STRIP": str(s)} for s in (1, 2, 4, 8, 16)},
-    "tiled_sorted": {"CROSSDEPTH_OPS_CUDA_TILED_SORTED": "1"},
-    "tiled_sorted_h1": {"CROSSDEPTH_OPS_CUDA_TILED_SORTED": "1",
-                        "CROSSDEPTH_OPS_CUDA_TILED_HEADS": "1"},
-    "tiled_w4": {"CROSSDEPTH_OPS_CUDA_TILED_WARPS": "4"},
-    "tiled_w8": {"CROSSDEPTH_OPS_CUDA_TILED_WARPS": "8"},
-    **{f"tiled_w8_s{s}": {"CROSSDEPTH_OPS_CUDA_TILED_WARPS": "8",
-                          "CROSSDEPTH_OPS_CUDA_TILED_STRIP": str(s)} for s in (2, 4)},
-    "tiled_plain": {"CROSSDEPTH_OPS_CUDA_TILED_PIPE": "0"},
-    "tiled_plain_s8": {"CROSSDEPTH_OPS_CUDA_TILED_PIPE": "0",
-                       "CROSSDEPTH_OPS_CUDA_TILED_STRIP": "8"},
-    "tiled_pipe": {"CROSSDEPTH_OPS_CUDA_TILED_PIPE": "1"},
-    "tiled_pipe_h4": {"CROSSDEPTH_OPS_CUDA_TILED_PIPE": "1",
-                      "CROSSDEPTH_OPS_CUDA_TILED_HEADS": "4"},
-    "tiled_pipe_w4": {"CROSSDEPTH_OPS_CUDA_TILED_PIPE": "1",
-                      "CROSSDEPTH_OPS_CUDA_TILED_WARPS": "4"},
-}
-ONLY_IN = {"tiled_w4": "fwd", "tiled_pipe_w4": "fwd"}
-_chosen = os.environ.get("CUDA_TIMING_VARIANTS")
-VARIANTS = {
-    name: env for name, env in ALL_VARIANTS.items()
-    if _chosen is None or name in ("warp", "tiled") or name in _chosen.split(",")
-}
+def _rel_diff(a: torch.Tensor, b: torch.Tensor) -> float:
+    """||a - b|| / ||b|| in float32."""
+    return ((a.float() - b.float()).norm() / b.float().norm()).item()
 
 
-def _timed_in(name: str, pass_: str, narrow: bool) -> bool:
-    """Whether variant `name` is timed in `pass_` ("fwd" or "bwd"): warp_narrow only with
-    `narrow`, the ONLY_IN variants only in their pass."""
-    return (name != "warp_narrow" or narrow) and ONLY_IN.get(name, pass_) == pass_
-
-
-@contextlib.contextmanager
-def env_set(env: dict[str, str]) -> Iterator[None]:
-    """The environment variables `env` set inside the block, restored after."""
-    old = {key: os.environ.get(key) for key in env}
-    os.environ.update(env)
-    try:
-        yield
-    finally:
-        for key, val in old.items():
-            if val is None:
-                del os.environ[key]
-            else:
-                os.environ[key] = val
-
-
-def time_fwd_kernels(q, k, v, geo, iters: int, narrow: bool = True) -> dict:
-    """Median ms of the forward kernel variants (VARIANTS; warp_narrow only with `narrow`)
-    on the same inputs, and the tiled kernel's relative difference to the warp kernel's."""
-    r = {}
-    outs = {}
-    for name, env in VARIANTS.items():
-        if not _timed_in(name, "fwd", narrow):
-            continue
-        algo = name.split("_")[0]
-        with env_set({"CROSSDEPTH_OPS_CUDA_FWD": algo, **env}):
-            outs[name] = kernels.windowed_attention_fwd(q, k, v, *geo)[0]
-            r[f"fwd_{name}_ms"] = bench(lambda: kernels.windowed_attention_fwd(q, k, v, *geo),
-                                        iters)
-    d = (outs["tiled"].float() - outs["warp"].float()).norm() / outs["warp"].float().norm()
-    r["fwd_tiled_vs_warp_rel_diff"] = d.item()
+def time_fwd_kernels(q, k, v, geo, iters: int) -> dict:
+    """Median ms of the warp and the tiled forward on the same inputs (q, k, v (T, H, C) bf16;
+    geo the grid arguments and scale of the raw op), and the tiled kernel's relative
+    difference to the warp kernel's output."""
+    r, outs = {}, {}
+    for kernel in KERNELS:
+        outs[kernel] = kernels.windowed_attention_fwd(q, k, v, *geo, kernel=kernel)[0]
+        r[f"fwd_{kernel}_ms"] = bench(
+            lambda kernel=kernel: kernels.windowed_attention_fwd(q, k, v, *geo, kernel=kernel),
+            iters,
+        )
+    r["fwd_tiled_vs_warp_rel_diff"] = _rel_diff(outs["tiled"], outs["warp"])
     return r
 
 
-def time_bwd_kernels(q, k, v, geo, iters: int, narrow: bool = True) -> dict:
-    """Median ms of the backward kernel variants (VARIANTS, as time_fwd_kernels; the tiled one
-    is opt-in) on the same inputs, and the largest relative difference of dq, dk, dv between
-    the tiled and the warp kernel."""
+def time_bwd_kernels(q, k, v, geo, iters: int) -> dict:
+    """Median ms of the warp and the tiled backward on the same inputs (as time_fwd_kernels),
+    and the largest relative difference of dq, dk, dv between them."""
     out, lse = kernels.windowed_attention_fwd(q, k, v, *geo)
     go = torch.randn_like(q)
     r, grads = {}, {}
-    for name, env in VARIANTS.items():
-        if not _timed_in(name, "bwd", narrow):
-            continue
-        algo = name.split("_")[0]
-        with env_set({"CROSSDEPTH_OPS_CUDA_BWD": algo, **env}):
-            grads[name] = kernels.windowed_attention_bwd(go, q, k, v, out, lse, *geo)
-            r[f"bwd_{name}_ms"] = bench(
-                lambda: kernels.windowed_attention_bwd(go, q, k, v, out, lse, *geo), iters
-            )
+    for kernel in KERNELS:
+        grads[kernel] = kernels.windowed_attention_bwd(go, q, k, v, out, lse, *geo,
+                                                       kernel=kernel)
+        r[f"bwd_{kernel}_ms"] = bench(
+            lambda kernel=kernel: kernels.windowed_attention_bwd(go, q, k, v, out, lse, *geo,
+                                                                 kernel=kernel),
+            iters,
+        )
     r["bwd_tiled_vs_warp_rel_diff"] = max(
-        ((t.float() - w.float()).norm() / w.float().norm()).item()
-        for t, w in zip(grads["tiled"], grads["warp"], strict=True)
+        _rel_diff(t, w) for t, w in zip(grads["tiled"], grads["warp"], strict=True)
     )
     return r
 
 
 def time_config(config: str, iters: int, dev: torch.device) -> dict:
+    """The timings of one rig (bf16, H = 8, C = 48), in ms, with its sizes."""
     pts, img, fid = (x.to(dev) for x in make_rig(config, seed=0).packed())
     n = pts.shape[0]
     valid = torch.ones(n, dtype=torch.bool, device=dev)
@@ -186,9 +107,8 @@ def time_config(config: str, iters: int, dev: torch.device) -> dict:
             True,
             DIM**-0.5,
         )
-        r = {"T": n, "kmax": int(grid.max_occupancy),
-             **time_fwd_kernels(q, k, v, geo, iters, narrow=False)}
-        r |= time_bwd_kernels(q, k, v, geo, iters, narrow=False)
+        r = {"T": n, "kmax": int(grid.max_occupancy), **time_fwd_kernels(q, k, v, geo, iters)}
+        r |= time_bwd_kernels(q, k, v, geo, iters)
         return r
     nbr_off, nbr_idx = cdo.window_neighbors(grid, backend="cuda")
     cnt = nbr_off.diff().float()
@@ -267,6 +187,7 @@ def time_config(config: str, iters: int, dev: torch.device) -> dict:
 
 
 def main() -> None:
+    """Time every config of CUDA_TIMING_CONFIGS into $OUT/timing_cuda.json."""
     dev = torch.device("cuda")
     res: dict = {"device": torch.cuda.get_device_name(), "torch": torch.__version__}
     out = os.environ.get("OUT", ".")

@@ -4,10 +4,15 @@ Every op is compared with ``backend="torch"`` run on the CPU (the attention refe
 4x rig runs in float64 on the GPU instead): cells, order, offsets and the
 neighbour lists exactly (a token may change column only where its continuous angle lies
 within 1e-5 relative of a bin edge: atan2 differs by an ulp between libraries), attention
-within SPEC.md's tolerances. Then the properties the reference cannot show: gradcheck on the
-GPU, opcheck on CUDA tensors, bit-exact determinism, no host synchronisation, CUDA graph
-capture and replay, torch.compile(fullgraph=True), and the worst cases (one cell holding
-every token, T >= 2^24). Skipped without a CUDA device or without the built extension.
+within docs/spec.md's tolerances (section 4). Then the properties the reference cannot show:
+gradcheck on the GPU, opcheck on CUDA tensors, bit-exact determinism, no host
+synchronisation, CUDA graph capture and replay, torch.compile(fullgraph=True), and the worst
+cases (one cell holding every token, T >= 2^24). The tiled tensor-core kernels are
+test_cuda_tiled.py's.
+
+Skipped where torch sees no CUDA device (a CPU machine, or a CPU build of torch). With a
+device, an extension that is missing or does not load fails every test with its import
+error; ``-m "not cuda"`` deselects these tests explicitly.
 """
 
 from __future__ import annotations
@@ -26,12 +31,15 @@ from crossdepth_ops.grid import CylinderGrid
 from crossdepth_ops.ops import custom_ops
 from crossdepth_ops.rigs import make_rig
 
-from .helpers import grid_args, grid_from_cells, rel_err
+from .helpers import grid_from_cells, rel_err
 from .test_cylinder_bin import extreme_h_cases
 
 DEV = torch.device("cuda")
-_REASON = cuda_backend.availability(DEV)
-pytestmark = [pytest.mark.cuda, pytest.mark.skipif(_REASON is not None, reason=str(_REASON))]
+CUDA_MARKS = [
+    pytest.mark.cuda,
+    pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device"),
+]
+pytestmark = CUDA_MARKS
 
 LOW = (torch.float16, torch.bfloat16)
 RIGS = [("paper", 1), ("2x", 1), ("4x", 1), ("paper", 4)]
@@ -41,6 +49,18 @@ RIG_IDS = [f"{c}-{f}f" for c, f in RIGS]
 # ---------------------------------------------------------------------------------------
 # helpers
 # ---------------------------------------------------------------------------------------
+def require_extension() -> None:
+    """Fail (not skip) where a CUDA device is there but the extension did not load."""
+    reason = cuda_backend.availability(DEV)
+    if reason is not None:
+        pytest.fail(reason, pytrace=False)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _extension_loaded() -> None:
+    require_extension()
+
+
 def _grid_to(grid: CylinderGrid, device: torch.device | str) -> CylinderGrid:
     """The same grid with every tensor on ``device``."""
     moved = {
@@ -97,7 +117,8 @@ EAGER_GATHER_ELEMENTS = 1 << 29
 def _eager_lowp(q, k, v, grid, go, gather_elements=EAGER_GATHER_ELEMENTS):
     """PyTorch's own eager attention in q's dtype over padded candidate lists.
 
-    Returns (out, dq, dk, dv), the low-precision baseline SPEC.md measures kernels against.
+    Returns (out, dq, dk, dv), the low-precision baseline docs/spec.md (section 4) measures
+    kernels against.
     Queries go in chunks whose padded (rows, M, H, C) gather holds at most
     ``gather_elements`` values. The chunks' dk and dv are summed in float32 (float64 for
     float64) and rounded once at the end: for one chunk that is exactly one eager call; for
@@ -286,15 +307,28 @@ def test_window_neighbors_edge_grids(n_theta, n_h, window, exclude):
 
 
 # ---------------------------------------------------------------------------------------
-# windowed attention: SPEC.md accuracy
+# windowed attention: docs/spec.md accuracy
 # ---------------------------------------------------------------------------------------
-@pytest.fixture(scope="module", params=RIGS, ids=RIG_IDS)
-def rig_grid(request) -> CylinderGrid:
-    config, n_frames = request.param
+def build_rig_grid(config: str, n_frames: int) -> CylinderGrid:
+    """The grid of a standard rig (docs/spec.md section 5), built on the GPU."""
     points, image_id, frame_id = _rig_tokens(config, n_frames)
     return cdo.build_grid(
         points.cuda(), image_id.cuda(), frame_id=frame_id.cuda(), n_frames=n_frames, backend="cuda"
     )
+
+
+@pytest.fixture(scope="module", params=RIGS, ids=RIG_IDS)
+def rig_grid(request) -> CylinderGrid:
+    return build_rig_grid(*request.param)
+
+
+# The rigs without the 4x one, whose float64 and dense checks add nothing the float32 and
+# per-candidate checks do not show (and take the longest): an indirect parametrization of
+# rig_grid.
+SMALL_RIGS = pytest.mark.parametrize(
+    "rig_grid", [r for r in RIGS if r[0] != "4x"], indirect=True,
+    ids=[i for r, i in zip(RIGS, RIG_IDS, strict=True) if r[0] != "4x"],
+)
 
 
 # Above this many tokens the float64 torch reference runs on the GPU (on the CPU it took 36 s
@@ -313,14 +347,13 @@ def _reference_fwd_bwd(q, k, v, grid, go):
     return tuple(x.cpu() for x in ref)
 
 
-@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_attention_matches_reference_fp(rig_grid, dtype):
-    if rig_grid.n_tokens > 50_000 and dtype == torch.float64:
-        pytest.skip("float64 on the 4x rig adds nothing the float32 run does not show")
-    q, k, v = _qkv(rig_grid.n_tokens, 8, 48, dtype, 1)
+def _assert_fp_matches_reference(grid: CylinderGrid, dtype: torch.dtype) -> None:
+    """out, lse, dq, dk, dv of the public cuda op (8 heads, C = 48) within 1e-5 (float32) or
+    1e-12 (float64) of the float64 reference."""
+    q, k, v = _qkv(grid.n_tokens, 8, 48, dtype, 1)
     go = torch.randn_like(q)
-    got = _fwd_bwd(q, k, v, rig_grid, go, "cuda")
-    ref = _reference_fwd_bwd(q, k, v, rig_grid, go)
+    got = _fwd_bwd(q, k, v, grid, go, "cuda")
+    ref = _reference_fwd_bwd(q, k, v, grid, go)
     assert got[0].dtype == dtype and got[0].is_contiguous()
     assert got[1].dtype == (torch.float64 if dtype == torch.float64 else torch.float32)
     finite = torch.isfinite(ref[1])
@@ -331,6 +364,15 @@ def test_attention_matches_reference_fp(rig_grid, dtype):
     ):
         assert rel_err(g, r) <= tol, name
     assert rel_err(got[1].cpu()[finite], ref[1][finite]) <= tol
+
+
+def test_attention_float32_matches_reference(rig_grid):
+    _assert_fp_matches_reference(rig_grid, torch.float32)
+
+
+@SMALL_RIGS
+def test_attention_float64_matches_reference(rig_grid):
+    _assert_fp_matches_reference(rig_grid, torch.float64)
 
 
 def _assert_public_within_twice_eager(grid: CylinderGrid, dtype: torch.dtype) -> None:
@@ -354,21 +396,18 @@ def test_attention_low_precision_within_twice_torch_eager(rig_grid, dtype):
     _assert_public_within_twice_eager(rig_grid, dtype)
 
 
-@pytest.mark.parametrize("lanes", ["auto", "narrow"])
 @pytest.mark.parametrize(
     ("dim", "heads"),
-    [(1, 3), (5, 2), (8, 1), (9, 3), (16, 5), (24, 2), (33, 1), (48, 3), (64, 2), (96, 1),
-     (100, 1), (128, 2), (129, 1), (200, 1), (256, 2)],
+    [(1, 3), (5, 2), (8, 1), (9, 3), (16, 5), (24, 2), (32, 2), (33, 1), (48, 3), (64, 2),
+     (96, 1), (100, 1), (128, 2), (129, 1), (200, 1), (256, 2)],
 )
-def test_attention_every_lane_group_matches_reference(dim, heads, lanes, monkeypatch):
+def test_attention_every_lane_group_matches_reference(dim, heads):
     """The warp-level kernels' lane groups (L = 1 .. 32 lanes per (token, head) with E
-    channels each, chosen from C: the narrow or the wide E, CROSSDEPTH_OPS_CUDA_LANES=narrow
-    forcing the narrow one; odd head counts put several tokens in one warp) in float64 and
-    float32 on dense cells (more candidates per window range than lanes in a group),
-    wrap-around and clipped rows, and a grid narrower than the window (n_theta <= 2r: each
-    cell once)."""
-    if lanes == "narrow":
-        monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_LANES", "narrow")
+    channels each, the narrow or the wide E as csrc/cuda/layout.h wide_lanes picks from C:
+    both occur among these dims, forward and backward; odd head counts put several tokens in
+    one warp) in float64 and float32 on dense cells (more candidates per window range than
+    lanes in a group), wrap-around and clipped rows, and a grid narrower than the window
+    (n_theta <= 2r: each cell once)."""
     grids = (_dense_grid(900, 7, 3, 5, n_images=3, seed=dim),
              _dense_grid(400, 3, 2, 5, n_images=2, seed=dim + 1))
     for grid, (dtype, tol) in itertools.product(
@@ -441,10 +480,12 @@ def test_opcheck_on_cuda_tensors():
     cell, _ = custom_ops.cylinder_bin_op(points, frame_id, valid, None, 1, 360, 128, "cuda")
     torch.library.opcheck(custom_ops.bucket_sort_op, (cell, 360 * 128, "cuda"))
     order, offsets, _ = custom_ops.bucket_sort_op(cell, 360 * 128, "cuda")
-    q, k, v = _qkv(points.shape[0], 2, 16, torch.float32, 4, grad=True)
+    q, k, v = _qkv(points.shape[0], 2, 16, torch.float32, 4)
+    geo = (cell, image_id, order, offsets, 360, 128, 5, True, 0.25)
+    torch.library.opcheck(custom_ops.windowed_attention_fwd_op, (q, k, v, *geo, "cuda"))
+    out, lse = custom_ops.windowed_attention_fwd_op(q, k, v, *geo, "cuda")
     torch.library.opcheck(
-        custom_ops.windowed_attention_op,
-        (q, k, v, cell, image_id, order, offsets, 360, 128, 5, True, 0.25, "cuda"),
+        custom_ops.windowed_attention_bwd_op, (torch.randn_like(q), q, k, v, out, lse, *geo, "cuda")
     )
 
 
@@ -598,17 +639,8 @@ def test_bin_and_sort_beyond_2_pow_24_tokens():
 
 
 # ---------------------------------------------------------------------------------------
-# the tiled tensor-core forward (csrc/cuda/windowed_attention_fwd_tiled.cu)
+# dense references (also test_cuda_tiled.py's)
 # ---------------------------------------------------------------------------------------
-def _tiled_or_skip():
-    op = getattr(torch.ops.crossdepth_ops, "cuda_windowed_attention_fwd_tiled", None)
-    if op is None:
-        pytest.skip("the extension was built without the tiled forward")
-    if torch.cuda.get_device_capability(DEV) < (8, 0):
-        pytest.skip("the tiled forward needs compute capability >= 8.0")
-    return op
-
-
 def _dense_mask(grid: CylinderGrid) -> Tensor:
     """(T, T) bool candidate mask from the reference's neighbour lists (CPU)."""
     cpu = _grid_to(grid, "cpu")
@@ -650,512 +682,3 @@ def _dense_grid(
     image_id = torch.randint(0, n_images, (n,), generator=g)
     return grid_from_cells(cell, image_id, n_theta=n_theta, n_h=n_h, window=window,
                            n_frames=n_frames, device=DEV)
-
-
-def _check_tiled(
-    op, grid: CylinderGrid, heads: int, dim: int, dtype: torch.dtype, seed: int
-) -> None:
-    q, k, v = _qkv(grid.n_tokens, heads, dim, dtype, seed)
-    scale = dim**-0.5
-    out, lse = op(q, k, v, *grid_args(grid), scale)
-    assert out.dtype == dtype and lse.dtype == torch.float32
-    mask = _dense_mask(grid)
-    ref_out, ref_lse = _dense_fwd(q.double(), k.double(), v.double(), mask)
-    low_out, _ = _dense_fwd(q, k, v, mask)
-    finite = torch.isfinite(ref_lse)
-    assert torch.equal(torch.isfinite(lse), finite), "lse finiteness differs"
-    assert torch.equal(out[~finite.any(1)].float(), torch.zeros_like(out[~finite.any(1)].float()))
-    err, base = rel_err(out, ref_out), rel_err(low_out, ref_out)
-    assert err <= 2e-2 and err <= 2 * base, f"out: {err:.2e} vs torch {dtype} {base:.2e}"
-    assert rel_err(lse[finite], ref_lse[finite]) <= 1e-3
-    again = op(q, k, v, *grid_args(grid), scale)
-    assert torch.equal(again[0], out) and torch.equal(again[1], lse), "not bit-identical"
-
-
-@pytest.mark.parametrize("dtype", LOW)
-def test_tiled_forward_matches_reference_on_rigs(rig_grid, dtype):
-    op = _tiled_or_skip()
-    if rig_grid.n_tokens > 50_000:
-        pytest.skip("the dense (T, T) check is too large at 4x")
-    _check_tiled(op, rig_grid, 8, 48, dtype, 11)
-
-
-@pytest.mark.parametrize(
-    ("n", "n_theta", "n_h", "window", "dim", "heads"),
-    [
-        (3000, 16, 4, 5, 48, 2),
-        (1500, 3, 2, 5, 16, 3),
-        (2000, 9, 1, 3, 64, 1),
-        (700, 1, 1, 1, 128, 2),
-        (1200, 40, 6, 7, 32, 2),
-        (900, 12, 3, 5, 96, 1),
-    ],
-)
-def test_tiled_forward_dense_cells(n, n_theta, n_h, window, dim, heads):
-    op = _tiled_or_skip()
-    grid = _dense_grid(n, n_theta, n_h, window, n_images=3, seed=n + dim)
-    for dtype in LOW:
-        _check_tiled(op, grid, heads, dim, dtype, n)
-    no_excl = dataclasses.replace(grid, exclude_same_image=False)
-    _check_tiled(op, no_excl, heads, dim, torch.bfloat16, n + 1)
-
-
-@pytest.mark.parametrize(
-    ("n", "n_theta", "n_h", "dim", "heads"),
-    [(3000, 16, 4, 48, 8), (2500, 12, 3, 48, 3), (400, 10, 4, 48, 5), (1500, 9, 2, 128, 3)],
-)
-def test_tiled_forward_heads_per_block(monkeypatch, n, n_theta, n_h, dim, heads):
-    """Every heads-per-block layout (CROSSDEPTH_OPS_CUDA_TILED_HEADS=1|2|4, partial head groups
-    included) gives bit-identical out and lse, and the automatic choice matches the reference."""
-    op = _tiled_or_skip()
-    grid = _dense_grid(n, n_theta, n_h, 5, n_images=3, seed=n + heads)
-    q, k, v = _qkv(grid.n_tokens, heads, dim, torch.bfloat16, n)
-    results = {}
-    for g in ("1", "2", "4"):
-        monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_HEADS", g)
-        results[g] = op(q, k, v, *grid_args(grid), dim**-0.5)
-    for g in ("2", "4"):
-        for a, b in zip(results[g], results["1"], strict=True):
-            assert torch.equal(a, b), f"{g} heads per block differ from 1"
-    monkeypatch.delenv("CROSSDEPTH_OPS_CUDA_TILED_HEADS")
-    _check_tiled(op, grid, heads, dim, torch.bfloat16, n)
-
-
-def _assert_tiled_like_warp(names, tiled, warp, ref) -> None:
-    """Each tiled result within 2e-2 of the reference and within twice the warp kernel's error
-    (+1e-3)."""
-    for name, t, w, r in zip(names, tiled, warp, ref, strict=True):
-        et, ew = rel_err(t, r), rel_err(w, r)
-        assert et <= 2e-2 and et <= 2 * ew + 1e-3, f"{name}: tiled {et:.2e} vs warp {ew:.2e}"
-
-
-def test_tiled_forward_is_what_auto_picks_for_large_windows(monkeypatch):
-    """Forced through the public op (CROSSDEPTH_OPS_CUDA_FWD=tiled), fwd + bwd match the warp
-    kernel's within the low-precision tolerance."""
-    _tiled_or_skip()
-    grid = _dense_grid(2500, 24, 4, 5, n_images=4, seed=5)
-    q, k, v = _qkv(grid.n_tokens, 4, 48, torch.bfloat16, 9)
-    go = torch.randn_like(q)
-    monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_BWD", "warp")
-    monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_FWD", "warp")
-    warp = _fwd_bwd(q, k, v, grid, go, "cuda")
-    monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_FWD", "tiled")
-    tiled = _fwd_bwd(q, k, v, grid, go, "cuda")
-    ref = _reference_fwd_bwd(q, k, v, grid, go)
-    _assert_tiled_like_warp(
-        ("out", "dq", "dk", "dv"),
-        (tiled[0], *tiled[2:]),
-        (warp[0], *warp[2:]),
-        (ref[0], *ref[2:]),
-    )
-
-
-# ---------------------------------------------------------------------------------------
-# the tiled tensor-core backward (experimental, csrc/cuda/windowed_attention_bwd_tiled.cu)
-# ---------------------------------------------------------------------------------------
-def _tiled_bwd_or_skip():
-    op = getattr(torch.ops.crossdepth_ops, "cuda_windowed_attention_bwd_tiled", None)
-    if op is None:
-        pytest.skip("the extension was built without the tiled backward")
-    if torch.cuda.get_device_capability(DEV) < (8, 0):
-        pytest.skip("the tiled backward needs compute capability >= 8.0")
-    return op
-
-
-def _dense_lowp_grads(q, k, v, mask, go):
-    """dq, dk, dv of masked attention in q's dtype (torch's own low-precision autograd)."""
-    q, k, v = (x.detach().requires_grad_(True) for x in (q, k, v))
-    out, _ = _dense_fwd(q, k, v, mask)
-    return torch.autograd.grad(out, (q, k, v), go)
-
-
-def _check_tiled_bwd(
-    op, grid: CylinderGrid, heads: int, dim: int, dtype, seed: int, lowp_baseline
-) -> None:
-    q, k, v = _qkv(grid.n_tokens, heads, dim, dtype, seed)
-    go = torch.randn_like(q)
-    scale = dim**-0.5
-    out, lse = cuda_backend.windowed_attention_fwd(q, k, v, *grid_args(grid), scale)
-    got = op(go, q, k, v, out, lse, *grid_args(grid), scale)
-    ref = _reference_fwd_bwd(q, k, v, grid, go)[2:]
-    base = lowp_baseline(q, k, v, go)
-    for name, g_, r, b in zip(("dq", "dk", "dv"), got, ref, base, strict=True):
-        assert g_.dtype == dtype
-        err, berr = rel_err(g_, r), rel_err(b, r)
-        assert err <= 2e-2 and err <= 2 * berr, f"{name}: {err:.2e} vs torch {dtype} {berr:.2e}"
-    again = op(go, q, k, v, out, lse, *grid_args(grid), scale)
-    assert all(torch.equal(a, b) for a, b in zip(again, got, strict=True)), "not bit-identical"
-
-
-@pytest.mark.parametrize(
-    ("n", "n_theta", "n_h", "window", "dim", "heads"),
-    [
-        (2500, 16, 4, 5, 48, 2),
-        (1200, 3, 2, 5, 16, 3),
-        (1500, 9, 1, 3, 64, 1),
-        (600, 1, 1, 1, 32, 2),
-    ],
-)
-def test_tiled_backward_dense_cells(n, n_theta, n_h, window, dim, heads):
-    op = _tiled_bwd_or_skip()
-    grid = _dense_grid(n, n_theta, n_h, window, n_images=3, seed=n + 7 * dim)
-    mask = _dense_mask(grid)
-    for dtype in LOW:
-        _check_tiled_bwd(
-            op, grid, heads, dim, dtype, n, lambda q, k, v, go: _dense_lowp_grads(q, k, v, mask, go)
-        )
-
-
-@pytest.mark.parametrize(
-    ("n", "n_theta", "n_h", "dim", "heads"),
-    [(2500, 16, 4, 48, 8), (400, 10, 4, 48, 5), (1200, 12, 3, 64, 3), (300, 6, 2, 16, 2)],
-)
-def test_tiled_backward_heads_per_block(monkeypatch, n, n_theta, n_h, dim, heads):
-    """Every heads-per-block layout of both backward passes (CROSSDEPTH_OPS_CUDA_TILED_HEADS=
-    1|2|4, partial head groups included) gives bit-identical dq, dk, dv, and the automatic
-    choice matches the reference."""
-    op = _tiled_bwd_or_skip()
-    grid = _dense_grid(n, n_theta, n_h, 5, n_images=3, seed=n + 3 * heads)
-    q, k, v = _qkv(grid.n_tokens, heads, dim, torch.bfloat16, n + 1)
-    go = torch.randn_like(q)
-    scale = dim**-0.5
-    out, lse = cuda_backend.windowed_attention_fwd(q, k, v, *grid_args(grid), scale)
-    results = {}
-    for g in ("1", "2", "4"):
-        monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_HEADS", g)
-        results[g] = op(go, q, k, v, out, lse, *grid_args(grid), scale)
-    for g in ("2", "4"):
-        for name, a, b in zip(("dq", "dk", "dv"), results[g], results["1"], strict=True):
-            assert torch.equal(a, b), f"{name}: {g} heads per block differ from 1"
-    monkeypatch.delenv("CROSSDEPTH_OPS_CUDA_TILED_HEADS")
-    mask = _dense_mask(grid)
-    _check_tiled_bwd(
-        op,
-        grid,
-        heads,
-        dim,
-        torch.bfloat16,
-        n + 1,
-        lambda q, k, v, go: _dense_lowp_grads(q, k, v, mask, go),
-    )
-
-
-@pytest.mark.parametrize("dtype", LOW)
-def test_tiled_backward_matches_reference_on_rigs(rig_grid, dtype):
-    op = _tiled_bwd_or_skip()
-    _check_tiled_bwd(
-        op, rig_grid, 8, 48, dtype, 13, lambda q, k, v, go: _eager_lowp(q, k, v, rig_grid, go)[1:]
-    )
-
-
-def test_tiled_backward_forced_through_the_public_op(monkeypatch):
-    _tiled_bwd_or_skip()
-    grid = _dense_grid(2000, 20, 4, 5, n_images=4, seed=21)
-    q, k, v = _qkv(grid.n_tokens, 4, 32, torch.bfloat16, 23)
-    go = torch.randn_like(q)
-    monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_BWD", "warp")
-    warp = _fwd_bwd(q, k, v, grid, go, "cuda")
-    monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_BWD", "tiled")
-    tiled = _fwd_bwd(q, k, v, grid, go, "cuda")
-    ref = _reference_fwd_bwd(q, k, v, grid, go)
-    assert torch.equal(tiled[0], warp[0])  # the forward is untouched
-    _assert_tiled_like_warp(("dq", "dk", "dv"), tiled[2:], warp[2:], ref[2:])
-
-
-def _auto_rule_grids() -> tuple[CylinderGrid, CylinderGrid]:
-    """The auto rules' grids on either side of 32 expected keys per window: 50 (as the 4x rig:
-    400 tokens * 25 / 200 cells) and the paper rig's (about 3)."""
-    medium = _dense_grid(400, 40, 5, 5, n_images=4, seed=41)
-    points, image_id, _ = _rig_tokens("paper", 1)
-    return medium, cdo.build_grid(points.cuda(), image_id.cuda(), backend="cuda")
-
-
-def _assert_auto_picks(monkeypatch, var: str, cases, make_run) -> None:
-    """For each (grid, expected, other) of ``cases``, ``make_run(grid)`` (inputs drawn once)
-    returns a call whose tensors with CROSSDEPTH_OPS_CUDA_<var> unset are bit for bit those
-    with it forced to ``expected``, and not all equal to those with ``other``."""
-    name = f"CROSSDEPTH_OPS_CUDA_{var}"
-    for grid, expected, other in cases:
-        run = make_run(grid)
-        monkeypatch.delenv(name, raising=False)
-        auto = run()
-        monkeypatch.setenv(name, expected)
-        forced = run()
-        monkeypatch.setenv(name, other)
-        not_picked = run()
-        assert all(torch.equal(a, f) for a, f in zip(auto, forced, strict=True)), expected
-        assert any(not torch.equal(a, n) for a, n in zip(auto, not_picked, strict=True)), (
-            f"{other} gives the same bits: no evidence"
-        )
-
-
-def test_auto_backward_is_tiled_from_32_expected_keys(monkeypatch):
-    """Unset, the backward takes the tiled kernel where the forward does, from 32 expected
-    keys per window on (625, and 50 as the 4x rig), and the warp kernel below (the paper rig,
-    about 3): bit for bit the forced kernel's gradients, and not the other kernel's."""
-    _tiled_bwd_or_skip()
-    large = _dense_grid(2000, 20, 4, 5, n_images=4, seed=31)  # 625 expected keys per window
-    medium, small = _auto_rule_grids()
-
-    def make_run(grid):
-        q, k, v = _qkv(grid.n_tokens, 2, 32, torch.bfloat16, 37)
-        go = torch.randn_like(q)
-        return lambda: _fwd_bwd(q, k, v, grid, go, "cuda")[2:]
-
-    cases = ((large, "tiled", "warp"), (medium, "tiled", "warp"), (small, "warp", "tiled"))
-    _assert_auto_picks(monkeypatch, "BWD", cases, make_run)
-
-
-def test_auto_forward_is_tiled_from_32_expected_keys(monkeypatch):
-    """The auto forward takes the tiled kernel from 32 expected keys per window on (a grid of
-    50, as the 4x rig: bit-equal to the forced tiled kernel) and the warp kernel below (the
-    paper rig, about 3)."""
-    _tiled_or_skip()
-    medium, small = _auto_rule_grids()
-    monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_BWD", "warp")
-
-    def make_run(grid):
-        q, k, v = _qkv(grid.n_tokens, 2, 32, torch.bfloat16, 43)
-        return lambda: (cdo.windowed_attention(q, k, v, grid, backend="cuda"),)
-
-    cases = ((medium, "tiled", "warp"), (small, "warp", "tiled"))
-    _assert_auto_picks(monkeypatch, "FWD", cases, make_run)
-
-
-# ---------------------------------------------------------------------------------------
-# strips of cells in the tiled kernels (tile::tiled_layout, CROSSDEPTH_OPS_CUDA_TILED_STRIP)
-# ---------------------------------------------------------------------------------------
-STRIP_GRIDS = [
-    # n, n_theta, n_h, window, n_frames, dim, heads
-    (1500, 40, 4, 5, 1, 48, 4),  # about 9 tokens per cell
-    (700, 13, 3, 3, 2, 32, 2),  # rows of 13 cells (strips of 3 end with one of 1), 2 frames
-    (900, 9, 2, 7, 1, 64, 3),  # S + 2r > n_theta beyond S = 3: clamped
-    (400, 30, 5, 5, 1, 16, 1),  # under 3 tokens per cell: many empty strips and skipped chunks
-]
-
-
-@pytest.mark.parametrize("sorted_space", ["0", "1"])
-@pytest.mark.parametrize(("n", "n_theta", "n_h", "window", "n_frames", "dim", "heads"),
-                         STRIP_GRIDS)
-def test_tiled_strips_match_reference(monkeypatch, n, n_theta, n_h, window, n_frames, dim,
-                                      heads, sorted_space):
-    """The tiled forward and backward with every strip width (1, 2, 3, 4, 8, 16 cells,
-    clamped where a strip's window would meet itself around the cylinder), in token and in
-    sorted space (CROSSDEPTH_OPS_CUDA_TILED_SORTED), match the reference, with and without the
-    same-image exclusion, and are bit-identical run to run."""
-    fwd, bwd = _tiled_or_skip(), _tiled_bwd_or_skip()
-    monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_SORTED", sorted_space)
-    grid = _dense_grid(n, n_theta, n_h, window, n_images=3, seed=n + dim, n_frames=n_frames)
-    no_excl = dataclasses.replace(grid, exclude_same_image=False)
-    for g_, strips in ((grid, ("1", "2", "3", "4", "8", "16")), (no_excl, ("1", "4"))):
-        mask = _dense_mask(g_)
-        for strip in strips:
-            monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_STRIP", strip)
-            _check_tiled(fwd, g_, heads, dim, torch.bfloat16, n)
-            _check_tiled_bwd(bwd, g_, heads, dim, torch.bfloat16, n,
-                             lambda q, k, v, go, m=mask: _dense_lowp_grads(q, k, v, m, go))
-
-
-@pytest.mark.parametrize("sorted_space", ["0", "1"])
-@pytest.mark.parametrize(
-    ("n", "n_theta", "n_h", "window"),
-    [
-        (1200, 64, 32, 31),  # 31 window rows: every lane of the reading warp but one has a row
-        (600, 20, 40, 31),  # rows narrower than the window: each one range, wrapped or not
-        (900, 48, 12, 21),  # rows clipped at the top and bottom of the grid
-    ],
-)
-def test_tiled_large_windows_match_reference(monkeypatch, n, n_theta, n_h, window,
-                                             sorted_space):
-    """Windows up to the tiled kernels' largest (31, up to 31 rows whose bounds one warp's
-    lanes read at once and compact with a scan, tile::window_bounds) match the reference,
-    forward and backward, with strips of 1 and 8 cells and the forward plain and pipelined,
-    in token and in sorted space."""
-    fwd, bwd = _tiled_or_skip(), _tiled_bwd_or_skip()
-    monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_SORTED", sorted_space)
-    grid = _dense_grid(n, n_theta, n_h, window, n_images=3, seed=n + window)
-    mask = _dense_mask(grid)
-    for strip, pipe in (("1", None), ("8", "0"), ("8", "1")):
-        monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_STRIP", strip)
-        if pipe is None:
-            monkeypatch.delenv("CROSSDEPTH_OPS_CUDA_TILED_PIPE", raising=False)
-        else:
-            monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_PIPE", pipe)
-        _check_tiled(fwd, grid, 2, 32, torch.bfloat16, n)
-        _check_tiled_bwd(bwd, grid, 2, 32, torch.bfloat16, n,
-                         lambda q, k, v, go, m=mask: _dense_lowp_grads(q, k, v, m, go))
-
-
-_TILED_OUTPUTS = ("out", "lse", "dq", "dk", "dv")
-
-
-def _tiled_fwd_bwd(fwd, bwd, q, k, v, go, grid, scale) -> tuple[Tensor, ...]:
-    """(out, lse, dq, dk, dv) from the raw tiled forward and backward ops."""
-    out, lse = fwd(q, k, v, *grid_args(grid), scale)
-    return (out, lse, *bwd(go, q, k, v, out, lse, *grid_args(grid), scale))
-
-
-def _assert_tiled_bit_equal(got, want, what: str) -> None:
-    """Each of (out, lse, dq, dk, dv) bit for bit; the message names the output and `what`."""
-    for name, a, b in zip(_TILED_OUTPUTS, got, want, strict=True):
-        assert torch.equal(a, b), f"{name}: {what}"
-
-
-def test_tiled_strips_heads_per_block_bit_identical(monkeypatch):
-    """With strips (S = 4), every heads-per-block layout gives bit-identical results."""
-    fwd, bwd = _tiled_or_skip(), _tiled_bwd_or_skip()
-    grid = _dense_grid(1200, 24, 4, 5, n_images=3, seed=77)
-    q, k, v = _qkv(grid.n_tokens, 5, 48, torch.bfloat16, 78)
-    go = torch.randn_like(q)
-    scale = 48**-0.5
-    monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_STRIP", "4")
-    results = {}
-    for g_ in ("1", "2", "4"):
-        monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_HEADS", g_)
-        results[g_] = _tiled_fwd_bwd(fwd, bwd, q, k, v, go, grid, scale)
-    for g_ in ("2", "4"):
-        _assert_tiled_bit_equal(results[g_], results["1"], f"{g_} heads per block differ from 1")
-
-
-@pytest.mark.parametrize(
-    ("n", "n_theta", "n_h", "window", "dim", "heads", "layouts"),
-    [
-        # (S, G) forced; 30 tokens per cell: two tiles per cell, four rounds of 4 warps at G = 4
-        (3600, 40, 3, 5, 48, 8, (("1", "1"), ("1", "2"), ("1", "4"), ("2", "2"), ("4", "1"))),
-        # 2 tokens per cell, the 4x occupancy: strips of 8 fill one or two tiles
-        (960, 60, 8, 5, 48, 8, (("4", "4"), ("8", "4"), ("8", "2"), ("16", "4"))),
-        # C = 32 and 64, partial head groups, clamped strips, empty strips
-        (1500, 13, 3, 3, 32, 3, (("1", "4"), ("3", "2"), ("8", "4"))),
-        (400, 30, 5, 5, 64, 5, (("1", "2"), ("8", "4"))),
-    ],
-)
-def test_tiled_eight_warps_bit_identical(monkeypatch, n, n_theta, n_h, window, dim, heads,
-                                         layouts):
-    """Eight warps per block (CROSSDEPTH_OPS_CUDA_TILED_WARPS=8) change how many units a block
-    runs per round, not the arithmetic: forward and backward bit-identical to four warps for
-    each forced strip width and heads per block, in token and sorted space."""
-    fwd, bwd = _tiled_or_skip(), _tiled_bwd_or_skip()
-    grid = _dense_grid(n, n_theta, n_h, window, n_images=3, seed=n + dim)
-    q, k, v = _qkv(grid.n_tokens, heads, dim, torch.bfloat16, n)
-    go = torch.randn_like(q)
-    scale = dim**-0.5
-    for sorted_space in ("0", "1"):
-        monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_SORTED", sorted_space)
-        for strip, g_ in layouts:
-            monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_STRIP", strip)
-            monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_HEADS", g_)
-            got = {}
-            for warps in ("4", "8"):
-                monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_WARPS", warps)
-                got[warps] = _tiled_fwd_bwd(fwd, bwd, q, k, v, go, grid, scale)
-            _assert_tiled_bit_equal(got["8"], got["4"],
-                                    f"8 warps differ from 4 (S = {strip}, G = {g_}, "
-                                    f"sorted {sorted_space})")
-
-
-@pytest.mark.parametrize("dtype", LOW)
-def test_tiled_eight_warps_match_reference_on_rigs(monkeypatch, rig_grid, dtype):
-    """Through the public op with both tiled kernels forced, eight warps per block and their
-    automatic layout (strips up to twice as full): within twice torch's own eager error on
-    the rigs, 4x included."""
-    _tiled_or_skip(), _tiled_bwd_or_skip()
-    for name, val in (("FWD", "tiled"), ("BWD", "tiled"), ("TILED_WARPS", "8")):
-        monkeypatch.setenv(f"CROSSDEPTH_OPS_CUDA_{name}", val)
-    for name in ("TILED_STRIP", "TILED_HEADS", "TILED_SORTED"):
-        monkeypatch.delenv(f"CROSSDEPTH_OPS_CUDA_{name}", raising=False)
-    _assert_public_within_twice_eager(rig_grid, dtype)
-
-
-@pytest.mark.parametrize("dim", [32, 48])
-@pytest.mark.parametrize("n", [100, 200, 400, 1000])
-def test_tiled_kernels_take_the_layout(layout_op, monkeypatch, n, dim):
-    """Unset, the tiled forward and the tiled backward each run the layout cuda_tiled_layout
-    reports for them (strip width, heads and warps per block; the two differ in W): bit for
-    bit the results of forcing that layout. At C = 48 with 1000 tokens the forward's strips
-    are one cell, so it is pipelined with one head per block (tile::tiled_heads_per_block)."""
-    fwd, bwd, layout = _tiled_or_skip(), _tiled_bwd_or_skip(), layout_op
-    grid = _dense_grid(n, 100, 1, 5, n_images=3, seed=n, invalid=0.0)
-    q, k, v = _qkv(grid.n_tokens, 2, dim, torch.bfloat16, n)
-    go = torch.randn_like(q)
-    scale = dim**-0.5
-    names = ("TILED_STRIP", "TILED_HEADS", "TILED_WARPS")
-    for name in names:
-        monkeypatch.delenv(f"CROSSDEPTH_OPS_CUDA_{name}", raising=False)
-    fwd_layout, bwd_layout = (layout(n, 2, dim, 100, 1, 5, 1, b) for b in (False, True))
-    auto = _tiled_fwd_bwd(fwd, bwd, q, k, v, go, grid, scale)
-
-    def force(lay) -> None:
-        for name, val in zip(names, (lay[0], lay[1], lay[3]), strict=True):
-            monkeypatch.setenv(f"CROSSDEPTH_OPS_CUDA_{name}", str(val))
-
-    force(fwd_layout)
-    out, lse = fwd(q, k, v, *grid_args(grid), scale)
-    force(bwd_layout)
-    forced = (out, lse, *bwd(go, q, k, v, out, lse, *grid_args(grid), scale))
-    _assert_tiled_bit_equal(auto, forced, f"auto differs from forward {fwd_layout}, "
-                                          f"backward {bwd_layout}")
-
-
-@pytest.mark.parametrize("dtype", LOW)
-def test_tiled_sorted_space_matches_token_space_on_rigs(monkeypatch, rig_grid, dtype):
-    """Sorted space changes where the rows are read from, not the arithmetic: forward and
-    backward bit-identical to token space on the rigs."""
-    fwd, bwd = _tiled_or_skip(), _tiled_bwd_or_skip()
-    q, k, v = _qkv(rig_grid.n_tokens, 8, 48, dtype, 19)
-    go = torch.randn_like(q)
-    scale = 48**-0.5
-    results = {}
-    for sorted_space in ("0", "1"):
-        monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_SORTED", sorted_space)
-        results[sorted_space] = _tiled_fwd_bwd(fwd, bwd, q, k, v, go, rig_grid, scale)
-    _assert_tiled_bit_equal(results["1"], results["0"], "sorted space differs from token space")
-
-
-# the pipelined staging of the tiled kernels (CROSSDEPTH_OPS_CUDA_TILED_PIPE=1, tile.cuh)
-@pytest.mark.parametrize(
-    ("n", "n_theta", "n_h", "window", "dim", "heads", "dtype", "strip"),
-    [
-        # 30 tokens per cell: windows of 9 cells hold 4-5 chunks, two tiles per cell
-        (3600, 40, 3, 5, 48, 8, torch.bfloat16, "1"),
-        # the 4x occupancy with strips of 8: windows of one or two chunks
-        (960, 60, 8, 5, 48, 8, torch.bfloat16, "8"),
-        # float16, C = 16, 32, 64, 128, partial head groups, windows of 3, clamped strips
-        (1500, 13, 3, 3, 32, 3, torch.float16, "1"),
-        (400, 30, 5, 5, 64, 5, torch.bfloat16, "4"),
-        (2000, 9, 1, 3, 16, 1, torch.float16, "1"),
-        (1200, 20, 4, 5, 128, 3, torch.bfloat16, "2"),
-    ],
-)
-def test_tiled_pipelined_bit_identical(monkeypatch, n, n_theta, n_h, window, dim, heads,
-                                       dtype, strip):
-    """The pipelined kernels stage the same chunks in the same order (the next chunk's rows
-    in flight through cp.async; heads per block capped at 2 unless forced): out and lse, and
-    dq, dk, dv of the tiled backward (C <= 64), bit-identical to the plain kernels, with four
-    and eight warps per block and a forced G."""
-    fwd = _tiled_or_skip()
-    bwd = _tiled_bwd_or_skip() if dim <= 64 else None
-    grid = _dense_grid(n, n_theta, n_h, window, n_images=3, seed=n + dim)
-    q, k, v = _qkv(grid.n_tokens, heads, dim, dtype, n)
-    go = torch.randn_like(q)
-    scale = dim**-0.5
-
-    def run() -> tuple[Tensor, ...]:
-        if bwd is None:
-            return fwd(q, k, v, *grid_args(grid), scale)
-        return _tiled_fwd_bwd(fwd, bwd, q, k, v, go, grid, scale)
-
-    monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_STRIP", strip)
-    monkeypatch.delenv("CROSSDEPTH_OPS_CUDA_TILED_SORTED", raising=False)
-    monkeypatch.delenv("CROSSDEPTH_OPS_CUDA_TILED_HEADS", raising=False)
-    monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_PIPE", "0")
-    want = run()
-    monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_PIPE", "1")
-    for warps, g_ in (("4", None), ("8", None), ("8", "4" if dim <= 64 else "2")):
-        monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_WARPS", warps)
-        if g_ is not None:
-            monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_HEADS", g_)
-        got = run()
-        for name, a, b in zip(_TILED_OUTPUTS, got, want, strict=False):
-            assert torch.equal(a, b), (
-                f"{name}: pipelined differs (W = {warps}, G = {g_ or 'auto'}, S = {strip})"
-            )

@@ -5,12 +5,12 @@ frames, NaN/Inf/on-axis points, masked tokens, a fixed h_range now and then).
 Every kernel function against the torch reference on the CPU: cells exactly (a column step
 only at a bin edge, as in test_cuda_backend.py), then on the reference's cells the order,
 offsets, maximum occupancy and neighbour lists exactly, the warp-level attention in float64
-and float32, and the tiled tensor-core forward and backward (forced; bfloat16, C = 16) in
-token and in sorted space. The rigs and SPEC.md's low-precision rule are tested in
-test_cuda_backend.py; here the grids are what is odd, so the tiled check is structural: the
-lse of every query (which a missing or extra candidate moves by its probability) within
-1e-3 of the float64 reference on the same bf16 inputs, and output and gradients within
-2e-2 (Frobenius, relative). Skipped without a CUDA device or the built extension.
+and float32, and the tiled tensor-core forward and backward (the raw tiled ops; bfloat16,
+C = 16). The rigs and docs/spec.md's low-precision rule (section 4) are tested in
+test_cuda_backend.py and test_cuda_tiled.py; here the grids are what is odd, so the tiled
+check is structural: the lse of every query (which a missing or extra candidate moves by its
+probability) within 1e-3 of the float64 reference on the same bf16 inputs, and output and
+gradients within 2e-2 (Frobenius, relative). Skips and failures as test_cuda_backend.py's.
 """
 
 from __future__ import annotations
@@ -23,11 +23,14 @@ from crossdepth_ops.backends import cuda as cuda_backend
 from crossdepth_ops.backends import torch_ref
 
 from .helpers import assert_rel_close, random_small_problem
-from .test_cuda_backend import _assert_cells_match
+from .test_cuda_backend import CUDA_MARKS, DEV, _assert_cells_match, require_extension
 
-DEV = torch.device("cuda")
-_REASON = cuda_backend.availability(DEV)
-pytestmark = [pytest.mark.cuda, pytest.mark.skipif(_REASON is not None, reason=str(_REASON))]
+pytestmark = CUDA_MARKS
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _extension_loaded() -> None:
+    require_extension()
 
 SEEDS = range(24)
 
@@ -87,19 +90,14 @@ def test_random_small_problems_match_reference(seed):
             assert_rel_close(g_, r, tol, f"{dtype} {name}", scale=go)
 
 
-@pytest.mark.parametrize("sorted_space", ["0", "1"])
 @pytest.mark.parametrize("seed", SEEDS)
-def test_random_small_problems_tiled(seed, sorted_space, monkeypatch):
-    """The tiled kernels forced on the odd grids (the automatic strip width and heads per
-    block; CROSSDEPTH_OPS_CUDA_TILED_SORTED has no effect in builds without sorted space)."""
-    fwd = getattr(torch.ops.crossdepth_ops, "cuda_windowed_attention_fwd_tiled", None)
-    bwd = getattr(torch.ops.crossdepth_ops, "cuda_windowed_attention_bwd_tiled", None)
-    if fwd is None or bwd is None or torch.cuda.get_device_capability(DEV) < (8, 0):
-        pytest.skip("no tiled kernels in this build or on this device")
-    monkeypatch.setenv("CROSSDEPTH_OPS_CUDA_TILED_SORTED", sorted_space)
+def test_random_small_problems_tiled(seed):
+    """The tiled kernels (the raw tiled ops, their automatic layout) on the odd grids."""
+    if torch.cuda.get_device_capability(DEV) < (8, 0):
+        pytest.skip("the tiled kernels need compute capability >= 8.0")
+    fwd = torch.ops.crossdepth_ops.cuda_windowed_attention_fwd_tiled
+    bwd = torch.ops.crossdepth_ops.cuda_windowed_attention_bwd_tiled
     c, cpu, cuda = _reference_grid(seed)
-    if c["window"] > 31:
-        pytest.skip("the tiled kernels take windows up to 31")
     n, heads, dim = c["points"].shape[0], 2, 16
     q, k, v, go = (t.to(torch.bfloat16) for t in _inputs(n, heads, dim, seed))
     scale = dim**-0.5

@@ -111,25 +111,27 @@ def windowed_attention_fwd(
     window: int,
     exclude_same_image: bool,
     scale: float,
+    kernel: str = "auto",
 ) -> tuple[Tensor, Tensor]:
     """Fused windowed attention forward (csrc/cuda/windowed_attention_fwd.cu).
 
-    Windows of 32 expected keys or more (``T * window**2 >= 32 * n_cells``) with bf16/fp16
-    inputs run the tiled tensor-core kernel (windowed_attention_fwd_tiled.cu);
-    ``CROSSDEPTH_OPS_CUDA_FWD=warp|tiled`` forces one. The backward picks its tiled kernel
-    by the same rule (bf16/fp16, C <= 64; tile::kTiledBwdMinWindowKeys);
-    ``CROSSDEPTH_OPS_CUDA_BWD=warp|tiled`` forces one.
+    With ``kernel="auto"``, windows of 32 expected keys or more (``T * window**2 >= 32 *
+    n_cells``) with bf16/fp16 inputs run the tiled tensor-core kernel
+    (windowed_attention_fwd_tiled.cu), smaller ones the warp-level kernel
+    (csrc/cuda/layout.h ``large_windows``); ``"warp"`` or ``"tiled"`` forces one (tests and
+    benchmarks; ``"tiled"`` is an error where the tiled kernel does not support the inputs).
 
     Args:
         q, k, v: (T, H, C) float64/float32/float16/bfloat16, C <= 256.
         cell, image_id, order: (T,) int64; offsets: (n_cells + 1,) int64.
+        kernel: "auto", "warp" or "tiled".
 
     Returns:
         out (T, H, C) q.dtype and lse (T, H) float32 (float64 for float64 inputs).
     """
     return torch.ops.crossdepth_ops.cuda_windowed_attention_fwd(
         q, k, v, cell, image_id, order, offsets, n_theta, n_h, window, exclude_same_image,
-        float(scale),
+        float(scale), kernel,
     )
 
 
@@ -149,16 +151,21 @@ def windowed_attention_bwd(
     window: int,
     exclude_same_image: bool,
     scale: float,
+    kernel: str = "auto",
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Fused windowed attention backward, no atomics (csrc/cuda/windowed_attention_bwd.cu).
 
+    The kernel choice as the forward's (the tiled backward: bf16/fp16, C <= 64).
+
     Args:
         grad_out, q, k, v, out: (T, H, C) one dtype; lse: (T, H) as the forward returned it.
+        cell, image_id, order: (T,) int64; offsets: (n_cells + 1,) int64.
+        kernel: "auto", "warp" or "tiled".
 
     Returns:
         dq, dk, dv (T, H, C) q.dtype.
     """
     return torch.ops.crossdepth_ops.cuda_windowed_attention_bwd(
         grad_out, q, k, v, out, lse, cell, image_id, order, offsets, n_theta, n_h, window,
-        exclude_same_image, float(scale),
+        exclude_same_image, float(scale), kernel,
     )

@@ -4,26 +4,16 @@
 #include <ATen/core/Tensor.h>
 
 #include <cstdint>
-#include <cstdlib>
-#include <cstring>
 #include <type_traits>
 
 #include "cuda/common.cuh"
+#include "cuda/layout.h"
 
 namespace crossdepth_ops {
 namespace cuda {
 
 // Lanes hold up to 8 channels each: C <= 8 * 32.
 constexpr int64_t kMaxHeadDim = 8 * kWarpSize;
-
-// Lanes that dispatch_lanes<kE> gives C channels: the smallest power of two L <= 32 with
-// L * kE >= C, or 0 where even 32 lanes of kE are too few.
-constexpr int lanes_for(int64_t C, int kE) {
-  for (int L = 1; L <= kWarpSize; L *= 2) {
-    if (L * kE >= C) return L;
-  }
-  return 0;
-}
 
 // Lane groups of the warp-level attention kernels: L lanes per (token, head), each holding
 // at most E channels. Calls fn(std::integral_constant<int, L>, std::integral_constant<int, E>)
@@ -43,19 +33,11 @@ void dispatch_lanes(int64_t C, Fn&& fn) {
   }
 }
 
-// dispatch_lanes<kE> or dispatch_lanes<kE2>, whichever wastes fewer channel slots L * E - C
-// (kE on a tie). The lanes of one warp serve 32 / L heads of one token (H >= 32 / L), which
-// all walk the same window: the walk's instructions are shared by the warp's heads, so
-// fewer lanes per head (a wider E) mean fewer walks per token. At C = 48: kE = 8 gives 8
-// lanes of 8 channels (16 of 64 slots idle, 4 heads per warp), kE2 = 12 gives 4 lanes of 12
-// (none idle, 8 heads per warp: one walk per token at H = 8).
-// CROSSDEPTH_OPS_CUDA_LANES=narrow forces kE (for benchmarks; read on every call).
+// dispatch_lanes<kE2> where layout.h wide_lanes(C, kE, kE2) says so (fewer idle channel
+// slots, so fewer window walks a token), else dispatch_lanes<kE>.
 template <int kE, int kE2, typename Fn>
 void dispatch_lanes_best(int64_t C, Fn&& fn) {
-  const char* env = std::getenv("CROSSDEPTH_OPS_CUDA_LANES");
-  const bool narrow = env != nullptr && std::strcmp(env, "narrow") == 0;
-  const int l1 = lanes_for(C, kE), l2 = lanes_for(C, kE2);
-  if (!narrow && l2 != 0 && (l1 == 0 || l2 * kE2 < l1 * kE)) {
+  if (wide_lanes(C, kE, kE2)) {
     dispatch_lanes<kE2>(C, fn);
   } else {
     dispatch_lanes<kE>(C, fn);

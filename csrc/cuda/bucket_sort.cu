@@ -1,4 +1,4 @@
-// bucket_sort: a stable sort of the tokens by cell, with the bucket offsets (SPEC.md
+// bucket_sort: a stable sort of the tokens by cell, with the bucket offsets (docs/spec.md
 // section 2).
 //
 // bucket_sort_cuda(cell, n_cells)
@@ -12,7 +12,7 @@
 //   max_occupancy  () int64: the largest cell's token count (the paper's K_max).
 //
 // Keys are the cells with invalid tokens mapped to n_cells, values the token indices in
-// ascending order; CUB's LSD radix sort is stable, so it yields exactly SPEC's order, and it
+// ascending order; CUB's LSD radix sort is stable, so it yields exactly the spec's order, and it
 // only sorts the bits that n_cells needs. offsets[c] is the number of sorted keys below c: a
 // binary search per cell, which keeps every thread's work at log2(T) whatever the
 // occupancy pattern (a change-point scatter would make one thread write all the empty cells

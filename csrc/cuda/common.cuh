@@ -1,7 +1,7 @@
 // Shared device helpers of the crossdepth_ops CUDA kernels.
 //
 // The window traversal below (for_each_window_range / for_each_candidate) is THE definition
-// of a query's candidate set on the GPU (SPEC.md section 3, docs/backends.md "Derived
+// of a query's candidate set on the GPU (docs/spec.md section 3, docs/backends.md "Derived
 // quantities"); window_neighbors and the tiled attention kernels walk windows through it.
 // The warp-level attention kernels use group_for_each_candidate, the same walk with its
 // loads spread over a lane group: it visits the same candidates in the same order (a model
@@ -198,7 +198,7 @@ __device__ __forceinline__ int64_t cell_column(int64_t cell, const FastDiv& thet
 }
 
 // Calls fn(s) for every candidate token s of a query with cell `cell` (on the grid) and camera
-// `img`, in canonical order (SPEC.md section 3). Cells hold valid tokens only, so the
+// `img`, in canonical order (docs/spec.md section 3). Cells hold valid tokens only, so the
 // same-image test is the only per-candidate mask.
 template <typename Fn>
 __device__ __forceinline__ void for_each_candidate(int64_t cell, int64_t img,
@@ -260,7 +260,7 @@ struct LaneGroup {
 // candidate s of the query (cell `cell` on the grid, camera `img`), in canonical order, with
 // the same s on all lanes. The loads are spread over the group, so the chain of dependent
 // memory reads per candidate shrinks: lane j reads the bounds of window range j (up to two
-// ranges per row, SPEC's row order), and then, range by range, sorted positions p + j and
+// ranges per row, the spec's row order), and then, range by range, sorted positions p + j and
 // their image ids, L at a time; the surviving candidates are taken from a ballot in
 // ascending p. Visits exactly for_each_candidate's candidates in its order.
 template <int L, typename Fn>

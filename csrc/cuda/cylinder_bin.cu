@@ -1,4 +1,4 @@
-// cylinder_bin: tokens -> cylinder grid cells (SPEC.md section 1).
+// cylinder_bin: tokens -> cylinder grid cells (docs/spec.md section 1).
 //
 // cylinder_bin_cuda(points, frame_id, valid, h_range, n_frames, n_theta, n_h)
 //   points    (T, 3) float32 | float64, CUDA: token positions in the rig frame (x, y, z).
@@ -17,7 +17,7 @@
 // Arithmetic: the same operations in the same order and precision as the torch reference
 // (points' dtype, every step rounded to nearest through the __*_rn intrinsics, so that the
 // compiler cannot contract a multiply and an add into an FMA the CPU does not do). Only
-// atan2 may differ by an ulp from the host library; SPEC.md tolerates that at bin edges.
+// atan2 may differ by an ulp from the host library; docs/spec.md tolerates that at bin edges.
 //
 // Launches: init + reduce + cells when h_range is None, cells alone otherwise. The per-frame
 // min/max use integer atomics on an order-preserving encoding of the floats (reduced in the
@@ -74,7 +74,7 @@ __device__ __forceinline__ double decode<double>(unsigned long long k) {
 // Empty min slot: no encoding of a float reaches it (the float32 keys are 32-bit).
 constexpr unsigned long long kEmptyMin = ~0ull;
 
-// theta and h of one token, and whether it is valid (SPEC.md "Tokens"; frame in range).
+// theta and h of one token, and whether it is valid (docs/spec.md "Tokens"; frame in range).
 template <typename scalar_t>
 __device__ __forceinline__ bool project(const scalar_t* __restrict__ p, bool valid, int64_t f,
                                         int64_t n_frames, scalar_t& theta, scalar_t& h) {

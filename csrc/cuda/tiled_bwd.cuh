@@ -1,7 +1,6 @@
 // The tiled backward's kernel and its launches (windowed_attention_bwd_tiled.cu has the design
-// and the host code): included once per warps-per-block W by windowed_attention_bwd_tiled.cu
-// (W = 4) and windowed_attention_bwd_tiled_w8.cu (W = 8), so the two sets of kernels compile
-// in parallel; each translation unit instantiates only its own W.
+// and the host code). Four warps a block (layout.h tiled_layout: more warps hold too many
+// registers for the dQ pass to keep several blocks an SM).
 #pragma once
 
 #include <ATen/ATen.h>
@@ -12,7 +11,9 @@
 #include <type_traits>
 
 #include "cuda/common.cuh"
-#include "cuda/tile.cuh"
+#include "cuda/layout.h"
+#include "cuda/tile_blocks.cuh"
+#include "cuda/tiled_host.cuh"
 
 namespace crossdepth_ops {
 namespace cuda {
@@ -21,8 +22,7 @@ namespace tile {
 // One pass of the tiled backward, prepared by attention_bwd_tiled: kv = false the dQ pass
 // (x1 = q, x2 = dO as rows, y1 = k, y2 = v as chunks, g1 = dq, g2 null; o = out, from which
 // with dO it computes its rows' D and writes them into delta), kv = true the dK/dV pass
-// (x1 = k, x2 = v, y1 = q, y2 = dO, g1 = dk, g2 = &dv, o null; reads delta); y1, y2 gathered
-// in sorted space.
+// (x1 = k, x2 = v, y1 = q, y2 = dO, g1 = dk, g2 = &dv, o null; reads delta).
 struct BwdPassArgs {
   const at::Tensor& x1;
   const at::Tensor& x2;
@@ -37,17 +37,12 @@ struct BwdPassArgs {
   const at::Tensor& offsets;
   const WindowGeom& g;
   const TiledLayout& layout;
-  const SortedSide& sd;
   bool exclude_same_image;
   double scale;
   at::Tensor& g1;
   at::Tensor* g2;
   bool kv;
 };
-
-// The pass for layout.warps = 4 and 8 (one translation unit each).
-void launch_bwd_tiled_pass_w4(const BwdPassArgs& a);
-void launch_bwd_tiled_pass_w8(const BwdPassArgs& a);
 
 }  // namespace tile
 
@@ -64,8 +59,8 @@ constexpr int kBwdPartKeys = 32;
 
 // KV = false: the dQ pass (x1 = q, x2 = dO for rows; y1 = k, y2 = v staged; row stats).
 // KV = true:  the dK/dV pass (x1 = k, x2 = v for rows; y1 = q, y2 = dO staged; column stats).
-// PIPE: the staging pipelined as in the forward (tiled_pipelined; token space only): two
-// buffers of staged rows, three of chunk tokens (with the KV pass's lse and D).
+// PIPE: the staging pipelined as in the forward (layout.h tiled_pipelined): two buffers of
+// staged rows, three of chunk tokens (with the KV pass's lse and D).
 template <typename scalar_t, int C, bool KV, int G, int W, bool PIPE>
 __global__ void __launch_bounds__(W * kWarpSize)
     attention_bwd_tiled_kernel(const scalar_t* __restrict__ x1, const scalar_t* __restrict__ x2,
@@ -77,8 +72,7 @@ __global__ void __launch_bounds__(W * kWarpSize)
                                const int64_t* __restrict__ order,
                                const int64_t* __restrict__ offsets, int64_t T, int64_t H,
                                WindowGeom g, int strip, FastDiv strips_per_row,
-                               int64_t n_strips, SortedSide sd, bool exclude_same_image,
-                               float scale,
+                               int64_t n_strips, bool exclude_same_image, float scale,
                                scalar_t* __restrict__ g1, scalar_t* __restrict__ g2) {
   static_assert(C % 16 == 0 && C <= kBwdMaxDim, "C must be a multiple of 16, at most 64");
   constexpr int NT = C / 8;
@@ -149,7 +143,7 @@ __global__ void __launch_bounds__(W * kWarpSize)
     load_a<scalar_t, C>(x2, rt, H, h, tig, a2);
     if (!KV) {
       // D = rowsum(dO * O) of the unit's rows, from dO's A fragments (a2) and O's loaded the
-      // same way (change 21: no D launch before the passes). Each thread sums its C / 4
+      // same way (so no separate D launch precedes the passes). Each thread sums its C / 4
       // channels of a row in a fixed order, then the row's four lanes (tig) are added by two
       // butterflies: the same bits for every block layout. The dK/dV pass reads these.
       uint32_t ao[C / 16][4];
@@ -229,31 +223,26 @@ __global__ void __launch_bounds__(W * kWarpSize)
         if (KV) mma_p_rows<scalar_t, C, NK>(sc, sY2h + key0 * kLd<C>, gid, tig, acc2);
       }
     };
-    // Thread tid < kKeyChunk: chunk k0's token tid into token buffer nb (its index in token
-    // space, its sorted position in sorted space): its camera and column, (PIPE) its rows'
-    // row_offset for stage_chunk_rows, (KV) lse and D indexed by it.
+    // Thread tid < kKeyChunk: chunk k0's token tid into token buffer nb: its camera and
+    // column, (PIPE) its rows' row_offset for stage_chunk_rows, (KV) its lse and D.
     const auto stage_tokens = [&](int64_t k0, int nb) {
-      const bool sorted = sd.img != nullptr;  // block-uniform
-      // s: the chunk token's index (token space) or sorted position (sorted space), and
-      // lse / D indexed by it
-      const int64_t s = stage_chunk_token_any(tid, k0, n_cols, sd, order, image_id, cell, sBegin,
-                                              sStart, w.a, g.theta, sImg[nb], sCol[nb]);
+      // s: the chunk token (-1 past the window)
+      const int64_t s = stage_chunk_token(tid, k0, n_cols, order, image_id, cell, sBegin, sStart,
+                                          w.a, g.theta, sImg[nb], sCol[nb]);
       if (PIPE) sRow[nb][tid] = row_offset<C>(s, H, h0);
       if (KV) {
-        const float* const lse_c = sorted ? sd.lse : lse;
-        const float* const delta_c = sorted ? sd.delta : delta;
         for (int j = 0; j < n_heads; ++j) {
           // a finite lse wherever a pair is unmasked (symmetry); 0 keeps masked lanes finite
-          const float l = s >= 0 ? lse_c[s * H + h0 + j] : 0.0f;
+          const float l = s >= 0 ? lse[s * H + h0 + j] : 0.0f;
           sLse[nb][j][tid] = l == -std::numeric_limits<float>::infinity() ? 0.0f : l * kLog2e;
-          sD[nb][j][tid] = s >= 0 ? delta_c[s * H + h0 + j] : 0.0f;
+          sD[nb][j][tid] = s >= 0 ? delta[s * H + h0 + j] : 0.0f;
         }
       }
     };
     const auto rows1 = [&](int buf) { return sY1 + (buf * G + hh) * kHeadTile; };
     const auto rows2 = [&](int buf) { return sY2 + (buf * G + hh) * kHeadTile; };
 
-    if constexpr (PIPE) {  // as the forward (tile.cuh for_each_chunk_pipelined)
+    if constexpr (PIPE) {  // as the forward (tile_blocks.cuh for_each_chunk_pipelined)
       const int64_t n_chunks = (n_cols + kKeyChunk - 1) / kKeyChunk;
       for_each_chunk_pipelined(
           n_chunks,
@@ -274,7 +263,7 @@ __global__ void __launch_bounds__(W * kWarpSize)
           n_cols,
           [&](int64_t k0) {
             stage_chunk_rows_direct<scalar_t, C, G, W * kWarpSize>(
-                k0, n_cols, sBegin, sStart, sd, order, y1, y2, H, h0, n_heads, sY1, sY2);
+                k0, n_cols, sBegin, sStart, order, y1, y2, H, h0, n_heads, sY1, sY2);
           },
           [&](int64_t k0) {
             if (tid < kKeyChunk) stage_tokens(k0, 0);
@@ -304,12 +293,12 @@ void launch_pass(const BwdPassArgs& a) {
       a.o != nullptr ? a.o->data_ptr<scalar_t>() : nullptr, a.delta.data_ptr<float>(),
       a.cell.data_ptr<int64_t>(), a.image_id.data_ptr<int64_t>(), a.order.data_ptr<int64_t>(),
       a.offsets.data_ptr<int64_t>(), T, H, a.g, a.layout.strip, a.layout.strips_per_row,
-      a.layout.n_strips, a.sd, a.exclude_same_image, static_cast<float>(a.scale),
+      a.layout.n_strips, a.exclude_same_image, static_cast<float>(a.scale),
       a.g1.data_ptr<scalar_t>(), a.g2 != nullptr ? a.g2->data_ptr<scalar_t>() : nullptr);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
 
-// The pass of W warps per block for a's dtype, head dim and heads per block.
+// The pass for a's dtype, head dim and heads per block, with W warps per block.
 template <int W>
 void launch_bwd_tiled_pass_for(const BwdPassArgs& a) {
   dispatch_tiled<kBwdMaxDim>(a.x1.scalar_type(), a.x1.size(2), a.layout,

@@ -13,14 +13,16 @@
 #include <limits>
 
 #include "cuda/common.cuh"
-#include "cuda/tile.cuh"
+#include "cuda/layout.h"
+#include "cuda/tile_blocks.cuh"
+#include "cuda/tiled_host.cuh"
 
 namespace crossdepth_ops {
 namespace cuda {
 namespace tile {
 
 // What the tiled forward launches with, validated and prepared by attention_fwd_tiled: q, k,
-// v 16-byte aligned contiguous (k, v gathered in sorted space), the grid's tensors contiguous.
+// v 16-byte aligned contiguous, the grid's tensors contiguous.
 struct FwdTiledArgs {
   const at::Tensor& q;
   const at::Tensor& k;
@@ -31,7 +33,6 @@ struct FwdTiledArgs {
   const at::Tensor& offsets;
   const WindowGeom& g;
   const TiledLayout& layout;
-  const SortedSide& sd;
   bool exclude_same_image;
   double scale;
   at::Tensor& out;
@@ -48,8 +49,8 @@ namespace {
 
 using namespace tile;
 
-// Fragment layouts and the building blocks: see cuda/tile.cuh. PIPE: the staging pipelined
-// (tiled_pipelined; token space only): two buffers of staged rows, three of chunk tokens.
+// Fragment layouts: cuda/ptx.cuh; the building blocks: cuda/tile_blocks.cuh. PIPE: the staging
+// pipelined (layout.h tiled_pipelined): two buffers of staged rows, three of chunk tokens.
 template <typename scalar_t, int C, int G, int W, bool PIPE>
 __global__ void __launch_bounds__(W * kWarpSize, tile_min_blocks(C, W))
     attention_fwd_tiled_kernel(const scalar_t* __restrict__ q, const scalar_t* __restrict__ k,
@@ -59,8 +60,8 @@ __global__ void __launch_bounds__(W * kWarpSize, tile_min_blocks(C, W))
                                const int64_t* __restrict__ order,
                                const int64_t* __restrict__ offsets, int64_t T, int64_t H,
                                WindowGeom g, int strip, FastDiv strips_per_row,
-                               int64_t n_strips, SortedSide sd, bool exclude_same_image,
-                               float scale_log2, scalar_t* __restrict__ out,
+                               int64_t n_strips, bool exclude_same_image, float scale_log2,
+                               scalar_t* __restrict__ out,
                                float* __restrict__ lse) {
   static_assert(C % 16 == 0 && C <= 128, "C must be a multiple of 16, at most 128");
   constexpr int NT = C / 8;          // n-tiles of the output
@@ -220,12 +221,12 @@ __global__ void __launch_bounds__(W * kWarpSize, tile_min_blocks(C, W))
           n_keys,
           [&](int64_t k0) {
             stage_chunk_rows_direct<scalar_t, C, G, W * kWarpSize>(
-                k0, n_keys, sBegin, sStart, sd, order, k, v, H, h0, n_heads, sK, sV);
+                k0, n_keys, sBegin, sStart, order, k, v, H, h0, n_heads, sK, sV);
           },
           [&](int64_t k0) {
             if (tid < kKeyChunk) {
-              stage_chunk_token_any(tid, k0, n_keys, sd, order, image_id, cell, sBegin, sStart,
-                                    w.a, g.theta, sImg[0], sCol[0]);
+              stage_chunk_token(tid, k0, n_keys, order, image_id, cell, sBegin, sStart, w.a,
+                                g.theta, sImg[0], sCol[0]);
             }
           },
           [&] { consume(rows_k(0), rows_v(0), sCol[0], sImg[0]); });
@@ -263,7 +264,7 @@ void launch_fwd_tiled(const FwdTiledArgs& a) {
       a.q.data_ptr<scalar_t>(), a.k.data_ptr<scalar_t>(), a.v.data_ptr<scalar_t>(),
       a.cell.data_ptr<int64_t>(), a.image_id.data_ptr<int64_t>(), a.order.data_ptr<int64_t>(),
       a.offsets.data_ptr<int64_t>(), T, H, a.g, a.layout.strip, a.layout.strips_per_row,
-      a.layout.n_strips, a.sd, a.exclude_same_image,
+      a.layout.n_strips, a.exclude_same_image,
       static_cast<float>(a.scale * 1.4426950408889634),  // log2(e)
       a.out.data_ptr<scalar_t>(), a.lse.data_ptr<float>());
   C10_CUDA_KERNEL_LAUNCH_CHECK();

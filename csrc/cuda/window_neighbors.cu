@@ -1,7 +1,6 @@
-// window_neighbors: explicit CSR candidate lists (SPEC.md section 3).
+// window_neighbors: explicit CSR candidate lists (docs/spec.md section 3).
 //
-// window_neighbors_cuda(cell, image_id, order, offsets, n_theta, n_h, window,
-//                       exclude_same_image)
+// window_neighbors_cuda(grid)  (ops.h GridArgs)
 //   cell      (T,) int64, CUDA: cell of each token, -1 when invalid (cylinder_bin).
 //   image_id  (T,) int64: camera of each token.
 //   order     (T,) int64, offsets (n_cells + 1,) int64: the buckets (bucket_sort).
@@ -56,14 +55,12 @@ __global__ void neighbors_kernel(const int64_t* __restrict__ cell,
 }  // namespace
 }  // namespace cuda
 
-std::tuple<at::Tensor, at::Tensor> window_neighbors_cuda(const at::Tensor& cell,
-                                                         const at::Tensor& image_id,
-                                                         const at::Tensor& order,
-                                                         const at::Tensor& offsets,
-                                                         int64_t n_theta, int64_t n_h,
-                                                         int64_t window,
-                                                         bool exclude_same_image) {
+std::tuple<at::Tensor, at::Tensor> window_neighbors_cuda(const GridArgs& grid) {
   using namespace cuda;
+  const at::Tensor& cell = grid.cell;
+  const at::Tensor& image_id = grid.image_id;
+  const at::Tensor& order = grid.order;
+  const bool exclude_same_image = grid.exclude_same_image;
   check_input(cell, "cell", at::kLong, 1);
   check_input(image_id, "image_id", at::kLong, 1, cell.device());
   check_input(order, "order", at::kLong, 1, cell.device());
@@ -71,13 +68,13 @@ std::tuple<at::Tensor, at::Tensor> window_neighbors_cuda(const at::Tensor& cell,
   TORCH_CHECK(image_id.size(0) == T && order.size(0) == T,
               "image_id and order must have shape (T,) with T = ", T, ", got ",
               image_id.sizes(), " and ", order.sizes());
-  const WindowGeom g = make_geom(n_theta, n_h, window, offsets, cell.device());
+  const WindowGeom g = make_geom(grid.n_theta, grid.n_h, grid.window, grid.offsets, cell.device());
   const c10::cuda::CUDAGuard guard(cell.device());
   const auto stream = at::cuda::getCurrentCUDAStream();
   const at::Tensor cells = cell.contiguous();
   const at::Tensor img = image_id.contiguous();
   const at::Tensor ord = order.contiguous();
-  const at::Tensor offs = offsets.contiguous();
+  const at::Tensor offs = grid.offsets.contiguous();
   at::Tensor counts = at::empty({T}, cells.options());
   at::Tensor nbr_offsets = at::empty({T + 1}, cells.options());
   nbr_offsets.narrow(0, 0, 1).zero_();

@@ -1,11 +1,11 @@
-// windowed_attention_bwd: fused cross-image windowed attention, backward (SPEC.md section 4).
+// windowed_attention_bwd: fused cross-image windowed attention, backward (docs/spec.md
+// section 4).
 //
-// windowed_attention_bwd_cuda(grad_out, q, k, v, out, lse, cell, image_id, order, offsets,
-//                             n_theta, n_h, window, exclude_same_image, scale)
+// windowed_attention_bwd_cuda(grad_out, q, k, v, out, lse, grid, scale, kernel)
 //   grad_out, q, k, v, out  (T, H, C) one dtype (float64 | float32 | float16 | bfloat16), CUDA.
 //   lse       (T, H) float32 (float64 for float64): as returned by the forward.
-//   cell, image_id, order, offsets, n_theta, n_h, window, exclude_same_image, scale: as for
-//             windowed_attention_fwd_cuda.
+//   grid, scale, kernel: as for windowed_attention_fwd_cuda (the tiled kernel is
+//             windowed_attention_bwd_tiled.cu, from layout.h kTiledBwdMinWindowKeys).
 // Returns
 //   dq, dk, dv (T, H, C) q.dtype; 0 for invalid tokens and tokens without candidates.
 //
@@ -13,7 +13,7 @@
 //   dq_t = scale * sum_{j in S(t)} P_tj (dP_tj - D_t) k_j
 //   dk_j = scale * sum_{t in S(j)} P_tj (dP_tj - D_t) q_t
 //   dv_j =         sum_{t in S(j)} P_tj dO_t
-// The candidate relation is symmetric (SPEC.md section 3), so token x gets all three of its
+// The candidate relation is symmetric (docs/spec.md section 3), so token x gets all three of its
 // gradients from ONE walk over its own window (for_each_candidate, the forward's traversal):
 // for each candidate y, x is the query of the pair (x, y) for dq_x and the key of the pair
 // (y, x) for dk_x and dv_x. One group of L lanes per (token, head) (attention.cuh
@@ -26,7 +26,8 @@
 
 #include "cuda/attention.cuh"
 #include "cuda/common.cuh"
-#include "cuda/tile.cuh"
+#include "cuda/layout.h"
+#include "cuda/tiled_host.cuh"
 #include "ops.h"
 
 namespace crossdepth_ops {
@@ -192,23 +193,23 @@ at::Tensor attention_delta(const at::Tensor& grad_out, const at::Tensor& out) {
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> windowed_attention_bwd_cuda(
     const at::Tensor& grad_out, const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
-    const at::Tensor& out, const at::Tensor& lse, const at::Tensor& cell,
-    const at::Tensor& image_id, const at::Tensor& order, const at::Tensor& offsets,
-    int64_t n_theta, int64_t n_h, int64_t window, bool exclude_same_image, double scale) {
+    const at::Tensor& out, const at::Tensor& lse, const GridArgs& grid, double scale,
+    cuda::KernelChoice kernel) {
   using namespace cuda;
-  const WindowGeom g = make_geom(n_theta, n_h, window, offsets, q.device());
-  check_attention_inputs(q, k, v, cell, image_id, order);
+  const WindowGeom g = make_geom(grid.n_theta, grid.n_h, grid.window, grid.offsets, q.device());
+  check_attention_inputs(q, k, v, grid.cell, grid.image_id, grid.order);
   check_backward_inputs(grad_out, out, lse, q);
-  if (tile::use_tiled("CROSSDEPTH_OPS_CUDA_BWD", q, window, g.n_cells, tile::kBwdMaxDim,
-                      tile::kTiledBwdMinWindowKeys)) {
-    return tile::attention_bwd_tiled(grad_out, q, k, v, out, lse, cell, image_id, order,
-                                     offsets, g, exclude_same_image, scale);
+  if (tile::use_tiled(kernel, "windowed_attention_bwd", q, grid.window, g.n_cells,
+                      tile::kBwdMaxDim, kTiledBwdMinWindowKeys)) {
+    return tile::attention_bwd_tiled(grad_out, q, k, v, out, lse, grid, g, scale,
+                                     tile::LayoutOverrides{});
   }
+  const bool exclude_same_image = grid.exclude_same_image;
   const c10::cuda::CUDAGuard guard(q.device());
   const at::Tensor go = grad_out.contiguous(), oc = out.contiguous(), lc = lse.contiguous();
   const at::Tensor qc = q.contiguous(), kc = k.contiguous(), vc = v.contiguous();
-  const at::Tensor cells = cell.contiguous(), img = image_id.contiguous();
-  const at::Tensor ord = order.contiguous(), offs = offsets.contiguous();
+  const at::Tensor cells = grid.cell.contiguous(), img = grid.image_id.contiguous();
+  const at::Tensor ord = grid.order.contiguous(), offs = grid.offsets.contiguous();
   const auto opts = q.options().memory_format(at::MemoryFormat::Contiguous);
   at::Tensor dq = at::empty(q.sizes(), opts);
   at::Tensor dk = at::empty(q.sizes(), opts);

@@ -1,12 +1,13 @@
-// windowed_attention_fwd: fused cross-image windowed attention, forward (SPEC.md section 4).
+// windowed_attention_fwd: fused cross-image windowed attention, forward (docs/spec.md
+// section 4).
 //
-// windowed_attention_fwd_cuda(q, k, v, cell, image_id, order, offsets, n_theta, n_h, window,
-//                             exclude_same_image, scale)
+// windowed_attention_fwd_cuda(q, k, v, grid, scale, kernel)
 //   q, k, v   (T, H, C) float64 | float32 | float16 | bfloat16, CUDA, one dtype; C <= 256.
-//   cell      (T,) int64: cell of each token, -1 when invalid.
-//   image_id  (T,) int64; order (T,) int64, offsets (n_cells + 1,) int64: the grid.
-//   n_theta, n_h, window, exclude_same_image: the window (SPEC.md section 3).
+//   grid      the grid and window (ops.h GridArgs; docs/spec.md section 3).
 //   scale     float: multiplies <q, k>.
+//   kernel    kAuto: the tiled kernel (windowed_attention_fwd_tiled.cu) where it is supported
+//             and the windows are large (layout.h large_windows), else this file's warp-level
+//             kernel; kWarp, kTiled force one (tests, benchmarks).
 // Returns
 //   out (T, H, C) q.dtype: softmax-weighted sum of the candidates' values; 0 for an invalid
 //       query or an empty candidate set.
@@ -29,7 +30,8 @@
 
 #include "cuda/attention.cuh"
 #include "cuda/common.cuh"
-#include "cuda/tile.cuh"
+#include "cuda/layout.h"
+#include "cuda/tiled_host.cuh"
 #include "ops.h"
 
 namespace crossdepth_ops {
@@ -137,22 +139,23 @@ void launch_fwd(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
 
 }  // namespace cuda
 
-std::tuple<at::Tensor, at::Tensor> windowed_attention_fwd_cuda(
-    const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, const at::Tensor& cell,
-    const at::Tensor& image_id, const at::Tensor& order, const at::Tensor& offsets,
-    int64_t n_theta, int64_t n_h, int64_t window, bool exclude_same_image, double scale) {
+std::tuple<at::Tensor, at::Tensor> windowed_attention_fwd_cuda(const at::Tensor& q,
+                                                               const at::Tensor& k,
+                                                               const at::Tensor& v,
+                                                               const GridArgs& grid, double scale,
+                                                               cuda::KernelChoice kernel) {
   using namespace cuda;
-  const WindowGeom g = make_geom(n_theta, n_h, window, offsets, q.device());
-  check_attention_inputs(q, k, v, cell, image_id, order);
-  if (tile::use_tiled("CROSSDEPTH_OPS_CUDA_FWD", q, window, g.n_cells, tile::kFwdMaxDim,
-                      tile::kTiledFwdMinWindowKeys)) {
-    return tile::attention_fwd_tiled(q, k, v, cell, image_id, order, offsets, g,
-                                     exclude_same_image, scale);
+  const WindowGeom g = make_geom(grid.n_theta, grid.n_h, grid.window, grid.offsets, q.device());
+  check_attention_inputs(q, k, v, grid.cell, grid.image_id, grid.order);
+  if (tile::use_tiled(kernel, "windowed_attention_fwd", q, grid.window, g.n_cells,
+                      tile::kFwdMaxDim, kTiledFwdMinWindowKeys)) {
+    return tile::attention_fwd_tiled(q, k, v, grid, g, scale, tile::LayoutOverrides{});
   }
+  const bool exclude_same_image = grid.exclude_same_image;
   const c10::cuda::CUDAGuard guard(q.device());
   const at::Tensor qc = q.contiguous(), kc = k.contiguous(), vc = v.contiguous();
-  const at::Tensor cells = cell.contiguous(), img = image_id.contiguous();
-  const at::Tensor ord = order.contiguous(), offs = offsets.contiguous();
+  const at::Tensor cells = grid.cell.contiguous(), img = grid.image_id.contiguous();
+  const at::Tensor ord = grid.order.contiguous(), offs = grid.offsets.contiguous();
   const int64_t T = q.size(0), H = q.size(1), C = q.size(2);
   const auto lse_dtype = q.scalar_type() == at::kDouble ? at::kDouble : at::kFloat;
   at::Tensor out = at::empty({T, H, C}, q.options().memory_format(at::MemoryFormat::Contiguous));
