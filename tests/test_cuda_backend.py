@@ -42,8 +42,10 @@ CUDA_MARKS = [
 pytestmark = CUDA_MARKS
 
 LOW = (torch.float16, torch.bfloat16)
-RIGS = [("paper", 1), ("2x", 1), ("4x", 1), ("paper", 4)]
-RIG_IDS = [f"{c}-{f}f" for c, f in RIGS]
+# (config, frames, yaw offset in degrees): the yawed rigs put the theta = +-pi seam inside a
+# camera overlap (thousands of seam-crossing pairs at 2x and 4x), so wrap bugs show.
+RIGS = [("paper", 1, 0.0), ("2x", 1, 45.0), ("4x", 1, 45.0), ("paper", 4, 45.0)]
+RIG_IDS = [f"{c}-{f}f" + (f"-yaw{y:g}" if y else "") for c, f, y in RIGS]
 
 
 # ---------------------------------------------------------------------------------------
@@ -71,8 +73,8 @@ def _grid_to(grid: CylinderGrid, device: torch.device | str) -> CylinderGrid:
     return dataclasses.replace(grid, **moved)
 
 
-def _rig_tokens(config: str, n_frames: int) -> tuple[Tensor, Tensor, Tensor]:
-    return make_rig(config, n_frames=n_frames, seed=3).packed()
+def _rig_tokens(config: str, n_frames: int, yaw: float = 0.0) -> tuple[Tensor, Tensor, Tensor]:
+    return make_rig(config, n_frames=n_frames, seed=3, yaw_offset_deg=yaw).packed()
 
 
 def _assert_cells_match(cell: Tensor, ref: Tensor, points: Tensor, n_theta: int) -> None:
@@ -156,9 +158,9 @@ def _eager_lowp(q, k, v, grid, go, gather_elements=EAGER_GATHER_ELEMENTS):
 # cylinder_bin, bucket_sort, window_neighbors: exact against the reference
 # ---------------------------------------------------------------------------------------
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-@pytest.mark.parametrize(("config", "n_frames"), RIGS, ids=RIG_IDS)
-def test_grid_ops_match_reference_on_rigs(config, n_frames, dtype):
-    points, image_id, frame_id = _rig_tokens(config, n_frames)
+@pytest.mark.parametrize(("config", "n_frames", "yaw"), RIGS, ids=RIG_IDS)
+def test_grid_ops_match_reference_on_rigs(config, n_frames, yaw, dtype):
+    points, image_id, frame_id = _rig_tokens(config, n_frames, yaw)
     points = points.to(dtype)
     n_cells = n_frames * 128 * 360
     cell, h_range = cdo.cylinder_bin(
@@ -309,9 +311,10 @@ def test_window_neighbors_edge_grids(n_theta, n_h, window, exclude):
 # ---------------------------------------------------------------------------------------
 # windowed attention: docs/spec.md accuracy
 # ---------------------------------------------------------------------------------------
-def build_rig_grid(config: str, n_frames: int) -> CylinderGrid:
-    """The grid of a standard rig (docs/spec.md section 5), built on the GPU."""
-    points, image_id, frame_id = _rig_tokens(config, n_frames)
+def build_rig_grid(config: str, n_frames: int, yaw: float = 0.0) -> CylinderGrid:
+    """The grid of a standard rig (docs/spec.md section 5), yawed by ``yaw`` degrees, built on
+    the GPU."""
+    points, image_id, frame_id = _rig_tokens(config, n_frames, yaw)
     return cdo.build_grid(
         points.cuda(), image_id.cuda(), frame_id=frame_id.cuda(), n_frames=n_frames, backend="cuda"
     )

@@ -259,8 +259,9 @@ def test_bad_inputs_are_clear_errors():
 # ---------------------------------------------------------------------------------------
 # GPU: accuracy against the reference
 # ---------------------------------------------------------------------------------------
-RIGS = [("paper", 1), ("4x", 1), ("paper", 4)]
-RIG_IDS = [f"{c}-{f}f" for c, f in RIGS]
+# (config, frames, yaw offset in degrees): yawed rigs put the theta seam inside an overlap
+RIGS = [("paper", 1, 0.0), ("4x", 1, 45.0), ("paper", 4, 45.0)]
+RIG_IDS = [f"{c}-{f}f" + (f"-yaw{y:g}" if y else "") for c, f, y in RIGS]
 REFERENCE_ON_GPU_TOKENS = 0  # the float64 reference runs on the GPU
 
 
@@ -268,8 +269,9 @@ REFERENCE_ON_GPU_TOKENS = 0  # the float64 reference runs on the GPU
 def rig_grid(request):
     if _REASON is not None:
         pytest.skip(_REASON)
-    config, n_frames = request.param
-    points, image_id, frame_id = make_rig(config, n_frames=n_frames, seed=3).packed()
+    config, n_frames, yaw = request.param
+    points, image_id, frame_id = make_rig(config, n_frames=n_frames, seed=3,
+                                          yaw_offset_deg=yaw).packed()
     return cdo.build_grid(points.cuda(), image_id.cuda(), frame_id=frame_id.cuda(),
                           n_frames=n_frames, backend="torch")
 
