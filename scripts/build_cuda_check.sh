@@ -1,7 +1,11 @@
 #!/usr/bin/env bash
-# CI build check of the C++/CUDA extension: compile and link crossdepth_ops._C against a
-# CUDA build of torch (no GPU needed), then run its host-only tests (tests/test_cuda_layout.py).
-# Idempotent: reuses the venv and ninja's object files.
+# CI build check of the C++/CUDA extension, from the sdist: build the sdist as a user would
+# (python -m build, isolated: no torch in its build environment, so the extension's sources get
+# in through MANIFEST.in alone), unpack it, compile and link crossdepth_ops._C from the unpacked
+# sources against a CUDA build of torch (no GPU needed), then run the extension's host-only
+# tests (tests/test_cuda_layout.py) against that library.
+# Idempotent: reuses the venv and ninja's object files (the sdist unpacks to the same folder,
+# with the sources' own modification times).
 #
 #   scripts/build_cuda_check.sh
 #
@@ -39,26 +43,43 @@ if [ ! -x "$venv/bin/python" ]; then
   python3 -m venv "$venv"
 fi
 if ! "$venv/bin/python" -c "import torch, sys; sys.exit(torch.version.cuda is None)" 2>/dev/null; then
-  "$venv/bin/pip" install "torch==${CUDA_TORCH_VERSION:-2.14.1}" numpy ninja setuptools wheel pytest
+  "$venv/bin/pip" install "torch==${CUDA_TORCH_VERSION:-2.14.1}"
+fi
+if ! "$venv/bin/python" -c "import build, ninja, numpy, pytest, setuptools, wheel" 2>/dev/null; then
+  "$venv/bin/pip" install build ninja numpy pytest setuptools wheel
 fi
 
 cd "$repo"
-# A separate build folder per venv keeps the lead's CPU build (if any) untouched.
-"$venv/bin/python" setup.py build_ext --build-temp build/cuda-check-temp \
-  --build-lib build/cuda-check-lib
-so=$(ls build/cuda-check-lib/crossdepth_ops/_C*.so)
-# Link check: load the library and find the seven operators.
-"$venv/bin/python" - "$so" <<'PY'
+# Build folders of their own (under the ignored build/) keep any other build untouched.
+check=$repo/build/cuda-check
+rm -rf "$check/sdist"
+mkdir -p "$check"
+"$venv/bin/python" -m build --sdist --outdir "$check/sdist" "$repo" >"$check/sdist.log" 2>&1 \
+  || { cat "$check/sdist.log" >&2; echo "build_cuda_check: the sdist build failed" >&2; exit 1; }
+tar -xzf "$check"/sdist/crossdepth_ops-*.tar.gz -C "$check/sdist"
+src=$(ls -d "$check"/sdist/crossdepth_ops-*/)
+echo "build_cuda_check: sdist $(ls "$check"/sdist/*.tar.gz), $(find "$src/csrc" -type f | wc -l) files under csrc/"
+(cd "$src" && "$venv/bin/python" setup.py build_ext --build-temp "$check/temp" \
+  --build-lib "$check/lib")
+so=$(ls "$check"/lib/crossdepth_ops/_C*.so)
+# Link check: load the library and find every operator that the sources define (the
+# m.def("name(...)") calls of their TORCH_LIBRARY blocks).
+"$venv/bin/python" - "$so" "$src/csrc" <<'PY'
+import pathlib
+import re
 import sys
+
 import torch
+
 torch.ops.load_library(sys.argv[1])
-for name in ("cylinder_bin", "bucket_sort", "window_neighbors", "windowed_attention_fwd",
-             "windowed_attention_fwd_tiled",
-             "windowed_attention_bwd", "windowed_attention_bwd_tiled"):
-    print(getattr(torch.ops.crossdepth_ops, "cuda_" + name).default._schema)
+sources = sorted(pathlib.Path(sys.argv[2]).rglob("*.cpp"))
+names = [n for f in sources for n in re.findall(r'm\.def\(\s*"(\w+)\(', f.read_text())]
+assert names, f"no m.def(...) operator definitions found in {sys.argv[2]}"
+for name in names:
+    print(getattr(torch.ops.crossdepth_ops, name).default._schema)
 PY
 # The extension's host-only tests (the tiled kernels' launch layout: no tensors, no device),
 # against this library and this torch.
-PYTHONPATH="$repo" CROSSDEPTH_OPS_CUDA_LIB="$repo/$so" "$venv/bin/python" -m pytest -q \
+PYTHONPATH="$repo" CROSSDEPTH_OPS_CUDA_LIB="$so" "$venv/bin/python" -m pytest -q \
   -p no:cacheprovider tests/test_cuda_layout.py
 echo "build_cuda_check: OK ($so, $(( $(date +%s) - start )) s, arch ${TORCH_CUDA_ARCH_LIST})"

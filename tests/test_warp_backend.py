@@ -2,7 +2,7 @@
 
 Kernel functions are compared one by one on the same inputs (docs/backends.md), so a
 mismatch names the op: cells exactly except tokens within 1e-5 (relative) of a bin edge,
-order/offsets/max occupancy/lists exactly, attention within SPEC.md's tolerances against
+order/offsets/max occupancy/lists exactly, attention within the tolerances of docs/spec.md against
 the float64 reference. Runs on the CPU (and on CUDA where Warp sees a GPU).
 """
 
@@ -19,16 +19,16 @@ import torch
 
 import crossdepth_ops as cdo
 from crossdepth_ops.backends import torch_ref
-from crossdepth_ops.backends import warp as warp_backend
 from crossdepth_ops.rigs import make_rig
 
 from .helpers import assert_rel_close, random_rig_grid, random_small_problem
 from .helpers import grid_args as grid_arguments
 
+# warp-lang is an optional extra; without it the package's import raises ModuleNotFoundError
+# (tests/test_packaging.py checks that the library works without it).
+warp_backend = pytest.importorskip("crossdepth_ops.backends.warp", reason="no warp-lang")
+
 CPU = torch.device("cpu")
-pytestmark = pytest.mark.skipif(
-    warp_backend.availability(CPU) is not None, reason=str(warp_backend.availability(CPU))
-)
 
 
 def _devices() -> list:
@@ -198,8 +198,8 @@ def test_specialised_kernels_on_paper_rig(head_dim):
     """The CPU kernels specialised for C (SPECIALISED_HEAD_DIMS) on the paper rig, where the
     launches are split over two threads: against the reference, and bit-identical to the same
     kernels run on one thread."""
-    attention = sys.modules["crossdepth_ops.backends.warp.windowed_attention"]
-    assert head_dim in attention.SPECIALISED_HEAD_DIMS
+    attention_rows = sys.modules["crossdepth_ops.backends.warp.windowed_attention_rows"]
+    assert head_dim in attention_rows.SPECIALISED_HEAD_DIMS
     points, image_id, frame_id = make_rig("paper", seed=5).packed()
     cell, _ = warp_backend.cylinder_bin(
         points, frame_id, torch.ones_like(image_id, dtype=torch.bool), None, 1, 360, 128
@@ -420,11 +420,14 @@ def test_opcheck_public_ops():
     torch.library.opcheck(ops.bucket_sort.default, (grid.cell, grid.n_cells, "warp"))
     grid_args = grid_arguments(grid)
     g = torch.Generator().manual_seed(1)
-    q, k, v = (
-        torch.randn(60, 2, 3, generator=g, dtype=torch.float64, requires_grad=True)
-        for _ in range(3)
+    # no requires_grad: the operators' gradient is the autograd.Function around them,
+    # checked through the public op by test_gradcheck_float64_through_public_op
+    q, k, v, d_out = (torch.randn(60, 2, 3, generator=g, dtype=torch.float64) for _ in range(4))
+    torch.library.opcheck(ops.windowed_attention_fwd.default, (q, k, v, *grid_args, 0.5, "warp"))
+    out, lse = ops.windowed_attention_fwd(q, k, v, *grid_args, 0.5, "warp")
+    torch.library.opcheck(
+        ops.windowed_attention_bwd.default, (d_out, q, k, v, out, lse, *grid_args, 0.5, "warp")
     )
-    torch.library.opcheck(ops.windowed_attention.default, (q, k, v, *grid_args, 0.5, "warp"))
     torch.library.opcheck(
         ops.window_neighbors.default,
         (*grid_args, "warp"),
@@ -463,30 +466,60 @@ def test_deterministic_on_paper_rig():
 
 
 BAD_CALLS = {
-    "points_shape": lambda b: cdo.build_grid(
-        torch.zeros(5, 2), torch.zeros(5, dtype=torch.int64), backend=b
+    "points_shape": (
+        lambda grid: cdo.build_grid(
+            torch.zeros(5, 2), torch.zeros(5, dtype=torch.int64), backend="warp"
+        ),
+        ValueError,
+        r"^points: expected shape \(T, 3\)",
     ),
-    "image_id_dtype": lambda b: cdo.build_grid(torch.zeros(5, 3), torch.zeros(5), backend=b),
-    "even_window": lambda b: cdo.build_grid(
-        torch.ones(5, 3), torch.zeros(5, dtype=torch.int64), window=4, backend=b
+    "image_id_dtype": (
+        lambda grid: cdo.build_grid(torch.zeros(5, 3), torch.zeros(5), backend="warp"),
+        TypeError,
+        r"^image_id: expected an integer dtype",
     ),
-    "n_cells": lambda b: cdo.bucket_sort(torch.zeros(3, dtype=torch.int64), 0, backend=b),
-    "q_shape": lambda b: cdo.windowed_attention(
-        torch.zeros(60, 2), torch.zeros(60, 2), torch.zeros(60, 2), _small_grid(), backend=b
+    "even_window": (
+        lambda grid: cdo.build_grid(
+            torch.ones(5, 3), torch.zeros(5, dtype=torch.int64), window=4, backend="warp"
+        ),
+        ValueError,
+        r"^window: expected an odd int",
     ),
-    "not_a_grid": lambda b: cdo.windowed_attention(
-        torch.zeros(4, 1, 2), torch.zeros(4, 1, 2), torch.zeros(4, 1, 2), object(), backend=b
+    "n_cells": (
+        lambda grid: cdo.bucket_sort(torch.zeros(3, dtype=torch.int64), 0, backend="warp"),
+        ValueError,
+        r"^n_cells: expected an int >= 1",
+    ),
+    "q_shape": (
+        lambda grid: cdo.windowed_attention(
+            torch.zeros(60, 2), torch.zeros(60, 2), torch.zeros(60, 2), grid, backend="warp"
+        ),
+        ValueError,
+        r"^q: expected shape \(T, H, C\)",
+    ),
+    "not_a_grid": (
+        lambda grid: cdo.windowed_attention(*[torch.zeros(4, 1, 2)] * 3, object(), backend="warp"),
+        TypeError,
+        r"^grid: expected a CylinderGrid",
     ),
 }
 
 
 @pytest.mark.parametrize("call", list(BAD_CALLS))
-def test_bad_input_raises_like_the_reference(call):
-    with pytest.raises((TypeError, ValueError)) as ref:
-        BAD_CALLS[call]("torch")
-    with pytest.raises(ref.type) as got:
-        BAD_CALLS[call]("warp")
-    assert str(got.value) == str(ref.value)
+def test_bad_input_is_rejected_before_any_warp_kernel(call, monkeypatch):
+    """Bad input to a public op with backend="warp" raises the error naming the argument before
+    the call reaches the Warp backend: its kernel functions are replaced by ones that fail."""
+    grid = _small_grid()
+
+    def reached(*args: object) -> None:
+        raise AssertionError("bad input reached a Warp kernel function")
+
+    for name in warp_backend.__all__:
+        if name not in ("availability", "warm_cache"):
+            monkeypatch.setattr(warp_backend, name, reached)
+    function, error, message = BAD_CALLS[call]
+    with pytest.raises(error, match=message):
+        function(grid)
 
 
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
@@ -523,3 +556,46 @@ def test_import_is_lazy_and_cache_directory_is_honoured(tmp_path):
     listing = result.stdout.strip().splitlines()[-1]
     for op in ("cylinder_bin", "bucket_sort", "window_neighbors", "windowed_attention"):
         assert f"wp_crossdepth_ops.backends.warp.{op}_" in listing, listing
+
+
+def test_warp_is_quiet_unless_asked_for():
+    """A process whose first import of Warp is crossdepth_ops' prints no Warp banner and no
+    module-load line; Warp's own setting (warp.config.log_level) brings the lines back."""
+    script = textwrap.dedent("""
+        import torch
+        import crossdepth_ops as cdo
+        cdo.cylinder_bin(torch.randn(50, 3), backend="warp")
+        import warp
+        assert warp.config.log_level == warp.LOG_WARNING, warp.config.log_level
+        print("--- asked for ---", flush=True)
+        warp.config.log_level = warp.LOG_INFO
+        cdo.bucket_sort(torch.zeros(50, dtype=torch.int64), 8, backend="warp")
+    """)
+    result = subprocess.run(
+        [sys.executable, "-c", script],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 0, result.stdout
+    quiet, _, asked = result.stdout.partition("--- asked for ---")
+    assert asked, result.stdout
+    assert "initialized" not in quiet and "Module " not in quiet, quiet
+    assert "Module crossdepth_ops.backends.warp.bucket_sort" in asked, asked
+
+
+def test_a_program_that_imported_warp_keeps_its_log_level():
+    """crossdepth_ops changes no Warp setting of a program that imported Warp before it."""
+    script = textwrap.dedent("""
+        import warp
+        import torch
+        import crossdepth_ops as cdo
+        cdo.cylinder_bin(torch.randn(50, 3), backend="warp")
+        assert warp.config.log_level == warp.LOG_INFO, warp.config.log_level
+    """)
+    result = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=300
+    )
+    assert result.returncode == 0, result.stderr
+    assert "Module crossdepth_ops.backends.warp.cylinder_bin" in result.stdout, result.stdout

@@ -1,5 +1,9 @@
 """Warp backend: the four ops as NVIDIA Warp kernels, on the CPU and on CUDA devices.
 
+Needs the optional warp-lang (the extra ``crossdepth_ops[warp]``): without it, importing
+this package raises ModuleNotFoundError with that hint, which the backend registry reports as
+the reason the backend is unavailable.
+
 Importing this package neither imports nor initialises Warp and compiles nothing: Warp is
 imported on the first kernel call (see ``_runtime``), and each op module's kernels are
 compiled on their first launch, or ahead of time by :func:`warm_cache`. Compiled modules are
@@ -16,6 +20,10 @@ from __future__ import annotations
 import torch
 
 from . import _runtime
+
+if not _runtime.installed():
+    raise ModuleNotFoundError(_runtime.INSTALL_HINT, name="warp")
+
 from . import bucket_sort as _bucket_sort_module
 from . import cylinder_bin as _cylinder_bin_module
 from . import window_neighbors as _window_neighbors_module
@@ -46,8 +54,9 @@ _OP_MODULES = (
 def availability(device: torch.device) -> str | None:
     """None when the Warp backend can run on ``device``, else the reason.
 
-    Usable: warp-lang importable and the device is the CPU or a CUDA device that Warp sees.
-    For the CPU this does not import Warp; for a CUDA device it initialises Warp once.
+    Usable: the device is the CPU or a CUDA device that Warp sees (warp-lang is importable, or
+    this package would not be). For the CPU this does not import Warp; for a CUDA device it
+    initialises Warp once.
     """
     return _runtime.unavailable_reason(device)
 

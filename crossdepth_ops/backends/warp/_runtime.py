@@ -2,7 +2,8 @@
 
 Nothing here imports Warp at module import time. ``warp()`` imports and initialises it on the
 first kernel call, so importing ``crossdepth_ops`` never pays Warp's start-up cost and never
-compiles a kernel.
+compiles a kernel. A process that had not imported Warp before gets it quiet: no start-up
+banner and no line per module load (see ``warp()``).
 
 Every array a kernel touches is a torch tensor wrapped zero-copy (``wp.from_torch``), so torch's
 allocator owns all memory (peak-memory numbers and CUDA graphs see it), and every launch goes to
@@ -19,6 +20,7 @@ import functools
 import importlib.util
 import itertools
 import os
+import sys
 from collections.abc import Iterator, Sequence
 from types import ModuleType
 from typing import Any
@@ -28,17 +30,25 @@ import torch
 CACHE_ENV = "CROSSDEPTH_OPS_WARP_CACHE"
 """Environment variable naming Warp's kernel cache directory (Warp appends its version)."""
 
-INSTALL_HINT = "warp-lang is not installed: pip install warp-lang"
+INSTALL_HINT = (
+    "warp-lang is not installed: pip install 'warp-lang>=1.19' (the extra crossdepth_ops[warp])"
+)
+
+
+def installed() -> bool:
+    """Whether warp-lang can be imported, found without importing it."""
+    try:
+        return importlib.util.find_spec("warp") is not None
+    except (ImportError, ValueError):  # e.g. a warp entry in sys.modules without a spec
+        return False
 
 
 def unavailable_reason(device: torch.device) -> str | None:
     """Why the Warp backend cannot run on ``device``, or None when it can.
 
-    CPU needs only an importable warp-lang (checked without importing it). CUDA devices also need
-    Warp to see the device, which initialises Warp once.
+    warp-lang is importable (the package's import checked it). The CPU needs nothing more; CUDA
+    devices also need Warp to see the device, which initialises Warp once.
     """
-    if importlib.util.find_spec("warp") is None:
-        return INSTALL_HINT
     if device.type == "cpu":
         return None
     if device.type != "cuda":
@@ -58,14 +68,24 @@ def unavailable_reason(device: torch.device) -> str | None:
 
 @functools.cache
 def warp() -> ModuleType:
-    """Import and initialise Warp once, applying ``CROSSDEPTH_OPS_WARP_CACHE``.
+    """Import and initialise Warp once, quiet, applying ``CROSSDEPTH_OPS_WARP_CACHE``.
+
+    Quiet: when this is the process's first import of Warp, Warp's log level is raised to
+    ``warp.LOG_WARNING``, which drops its start-up banner and its line per module load (both
+    info messages) and keeps its warnings and errors. A program that wants them sets Warp's own
+    setting, ``warp.config.log_level = warp.LOG_INFO``, either after the first crossdepth_ops
+    call (module loads print again) or before it, having imported Warp itself (then this
+    function changes no Warp setting of the program's but the cache directory, below).
 
     The cache variable is applied only while Warp has no cache directory yet, i.e. when
     crossdepth_ops is the first to initialise Warp and the program did not set
     ``warp.config.kernel_cache_dir`` itself; otherwise Warp's own setting stays in effect.
     """
+    first_import = "warp" not in sys.modules
     import warp as wp  # noqa: PLC0415  (lazy on purpose: see the module docstring)
 
+    if first_import:
+        wp.config.log_level = wp.LOG_WARNING
     cache_dir = os.environ.get(CACHE_ENV)
     if cache_dir and wp.config.kernel_cache_dir is None:
         wp.config.kernel_cache_dir = cache_dir

@@ -1,7 +1,7 @@
-"""Warp cell-bucket sort (SPEC.md section 2): stable sort by cell, offsets, max occupancy.
+"""Warp cell-bucket sort (docs/spec.md section 2): stable sort by cell, offsets, max occupancy.
 
 ``wp.utils.radix_sort_pairs`` is an LSD radix sort, hence stable: sorting (key = cell, or
-n_cells for an invalid token; value = token index) from token order gives SPEC's
+n_cells for an invalid token; value = token index) from token order gives docs/spec.md's
 (cell, token index) order with the invalid tokens last, by token index. Only the bits that
 n_cells needs are sorted. Offsets come from one pass over the sorted keys: each position where
 the key changes writes the offsets of the cells from the previous key up to its own.

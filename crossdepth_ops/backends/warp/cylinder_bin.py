@@ -1,4 +1,4 @@
-"""Warp cylinder binning (SPEC.md section 1): token points -> grid cells.
+"""Warp cylinder binning (docs/spec.md section 1): token points -> grid cells.
 
 Two kernels: per-frame h range by atomic min/max (exact and order-independent, min and max
 being exact operations), then the cells. Nothing is read back to the host. The arithmetic
@@ -34,7 +34,7 @@ def _kernels() -> SimpleNamespace:
         n_frames: int,
         t: int,
     ):
-        """(is valid, h = z / rho) of token t: SPEC.md's validity rule.
+        """(is valid, h = z / rho) of token t: the validity rule of docs/spec.md.
 
         A frame id outside [0, n_frames) also makes the token invalid: on CUDA the public checks
         do not read ids (that would synchronise), and such a token must not index h_range.
@@ -161,7 +161,7 @@ def cylinder_bin(
             [points, frame_id, valid, n_frames, h_range],
             device,
         )
-        # Frames without a valid token kept (inf, -inf); SPEC reports (0, 0).
+        # Frames without a valid token kept (inf, -inf); docs/spec.md reports (0, 0).
         h_range.masked_fill_((h_range[:, :1] > h_range[:, 1:]).expand(-1, 2), 0)
     cell = torch.empty(n_tokens, dtype=torch.int64, device=device)
     cells_per_radian = n_theta / (

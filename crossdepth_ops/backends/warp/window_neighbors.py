@@ -1,14 +1,14 @@
-"""Warp window neighbourhood (SPEC.md section 3): the window walk and the explicit lists.
+"""Warp window neighbourhood (docs/spec.md section 3): the window walk and the explicit lists.
 
 ``window_funcs()`` holds the window geometry that every window kernel shares (these lists and
 both attention passes). A row of the window is the run of min(2r + 1, n_theta) cells that
 starts at u - r (mod n_theta): cells of d = -r .. min(r, n_theta - r - 1), each cell once when
 n_theta <= 2r. In bucket order that run is one range of sorted positions, or two where it
-wraps past the end of the row (KERNELS.md, "Sorted space"). Every kernel walks rows
+wraps past the end of the row (docs/kernels.md, "Sorted space"). Every kernel walks rows
 ascending, then these ranges in d order: the canonical order.
 
 The lists are built by count, scan (torch.cumsum) and fill; reading the total back to size
-the index array is this op's one host synchronisation, which SPEC.md allows here only.
+the index array is this op's one host synchronisation, which docs/spec.md allows here only.
 """
 
 # No ``from __future__ import annotations``: Warp reads the kernels' annotations as objects
