@@ -8,7 +8,7 @@ run on CUDA tensors): what is left is what every call pays on the host before an
 (argument checks, backend resolution, the operator dispatch, the autograd.Function), on any
 machine. ``cuda`` cases time the same calls with the real CUDA kernels on tiny inputs,
 without synchronising: the host time of the call including its kernel launches.
-The goal on a GPU host is <= 10 us per attention call (docs/spec.md section 6).
+The goal on a GPU host is <= 10 us per attention call (docs/kernels.md, open performance gaps).
 """
 
 from __future__ import annotations
