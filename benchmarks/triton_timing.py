@@ -18,7 +18,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -37,24 +36,13 @@ from crossdepth_ops.backends import torch_ref  # noqa: E402
 from crossdepth_ops.backends import triton as tb  # noqa: E402
 from crossdepth_ops.rigs import make_rig  # noqa: E402
 
+if __package__:  # imported as benchmarks.triton_timing
+    from .cuda_timing import bench  # noqa: E402
+else:  # run as a script: its folder is on sys.path
+    from cuda_timing import bench  # noqa: E402
+
 N_THETA, N_H, WINDOW, HEADS, DIM = 360, 128, 5, 8, 48
-
-
-def bench(fn: Callable[[], object], iters: int = 100, warm: int = 10) -> float:
-    """Median milliseconds of fn between CUDA events."""
-    for _ in range(warm):
-        fn()
-    torch.cuda.synchronize()
-    times = []
-    for _ in range(iters):
-        start = torch.cuda.Event(enable_timing=True)
-        end = torch.cuda.Event(enable_timing=True)
-        start.record()
-        fn()
-        end.record()
-        end.synchronize()
-        times.append(start.elapsed_time(end))
-    return statistics.median(times)
+ITERS, WARM = 100, 10  # CUDA-event repeats and warm-up calls per timing
 
 
 def seconds(fn: Callable[[], object]) -> float:
@@ -115,11 +103,12 @@ def time_config(config: str, dev: torch.device) -> dict:
                          capture_output=True, text=True, check=True)
     r |= json.loads(res.stdout.strip().splitlines()[-1])
 
-    r["triton_fwd_ms"] = bench(fwd)
-    r["triton_fwdbwd_ms"] = bench(lambda: fwd_bwd(tb, q, k, v, go, geo))
+    r["triton_fwd_ms"] = bench(fwd, ITERS, WARM)
+    r["triton_fwdbwd_ms"] = bench(lambda: fwd_bwd(tb, q, k, v, go, geo), ITERS, WARM)
     if cuda_backend.availability(dev) is None:
-        r["cuda_fwd_ms"] = bench(lambda: cuda_backend.windowed_attention_fwd(q, k, v, *geo))
-        r["cuda_fwdbwd_ms"] = bench(lambda: fwd_bwd(cuda_backend, q, k, v, go, geo))
+        r["cuda_fwd_ms"] = bench(lambda: cuda_backend.windowed_attention_fwd(q, k, v, *geo),
+                                 ITERS, WARM)
+        r["cuda_fwdbwd_ms"] = bench(lambda: fwd_bwd(cuda_backend, q, k, v, go, geo), ITERS, WARM)
         r["ratio_fwd_triton_vs_cuda"] = r["triton_fwd_ms"] / r["cuda_fwd_ms"]
         r["ratio_fwdbwd_triton_vs_cuda"] = r["triton_fwdbwd_ms"] / r["cuda_fwdbwd_ms"]
         ref = cuda_backend.windowed_attention_fwd(q, k, v, *geo)[0].float()

@@ -8,6 +8,8 @@ definitions of docs/spec.md sections 3 and 4:
   enough for the 2x rigs (it is itself checked against ``brute_candidates``);
 - ``dense_attention`` / ``dense_reference`` attend in float64 under a dense (T, T) pair
   mask, ``list_attention`` under explicit candidate lists (large T).
+- ``eager_padded_attention`` is PyTorch's own eager attention in the inputs' dtype over
+  padded candidate lists, the low-precision baseline (not an oracle).
 """
 
 from __future__ import annotations
@@ -244,6 +246,56 @@ def list_attention(
     p = torch.where(mask[:, None, :], torch.exp(s - torch.where(finite, lse, 0.0)[..., None]), 0.0)
     out = torch.einsum("thm,tmhc->thc", p, vd[index])
     return out, lse
+
+
+def eager_padded_attention(
+    q: Tensor,
+    k: Tensor,
+    v: Tensor,
+    go: Tensor,
+    nbr_off: Tensor,
+    nbr_idx: Tensor,
+    scale: float,
+    gather_elements: int = 1 << 29,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """PyTorch's own eager attention in q's dtype over padded candidate lists: the
+    low-precision baseline docs/spec.md (section 4) measures kernels against.
+
+    Args:
+        q, k, v, go: (T, H, C) one dtype (go the gradient of out); nbr_off (T + 1,), nbr_idx
+            (nnz,) int64: the candidate lists in CSR, as ``window_neighbors`` gives them.
+
+    Returns:
+        (out, dq, dk, dv), (T, H, C) q.dtype. Queries go in chunks whose padded (rows, M, H, C)
+        gather holds at most ``gather_elements`` values. The chunks' dk and dv are summed in
+        float32 (float64 for float64) and rounded once at the end: for one chunk that is
+        exactly one eager call; for several, where one eager call would accumulate them in
+        q's dtype, a baseline no looser.
+    """
+    count = nbr_off[1:] - nbr_off[:-1]
+    n, h, c = q.shape
+    m = max(int(count.max()), 1) if n else 1
+    rows = max(1, gather_elements // (m * h * c))
+    slot = torch.arange(m, device=q.device)
+    k, v = (x.detach().requires_grad_(True) for x in (k, v))
+    out, dq = torch.empty_like(q), torch.empty_like(q)
+    dk = torch.zeros(q.shape, dtype=torch.promote_types(q.dtype, torch.float32), device=q.device)
+    dv = torch.zeros_like(dk)
+    for lo in range(0, n, rows):
+        hi = min(n, lo + rows)
+        mask = slot[None, :] < count[lo:hi, None]
+        idx = torch.where(mask, nbr_off[lo:hi, None] + slot[None, :], 0)
+        idx = nbr_idx[idx.clamp(max=max(nbr_idx.numel() - 1, 0))] if nbr_idx.numel() else idx
+        qc = q.detach()[lo:hi].requires_grad_(True)
+        s = torch.einsum("thc,tmhc->thm", qc, k[idx]) * scale
+        s = s.masked_fill(~mask[:, None, :], -math.inf)
+        p = torch.softmax(s, dim=-1).nan_to_num(0.0)
+        oc = torch.einsum("thm,tmhc->thc", p, v[idx])
+        gq, gk, gv = torch.autograd.grad(oc, (qc, k, v), go[lo:hi])
+        out[lo:hi], dq[lo:hi] = oc.detach(), gq
+        dk += gk.to(dk.dtype)
+        dv += gv.to(dv.dtype)
+    return out, dq, dk.to(q.dtype), dv.to(q.dtype)
 
 
 def assert_rel_close(

@@ -33,7 +33,13 @@ from crossdepth_ops.backends.triton import ops as tops  # noqa: E402
 from crossdepth_ops.backends.triton import tuning  # noqa: E402
 from crossdepth_ops.rigs import make_rig  # noqa: E402
 
-from .helpers import grid_args, grid_from_cells, random_rig_grid, rel_err  # noqa: E402
+from .helpers import (  # noqa: E402
+    eager_padded_attention,
+    grid_args,
+    grid_from_cells,
+    random_rig_grid,
+    rel_err,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 DEV = torch.device("cuda")
@@ -292,38 +298,6 @@ def test_float32_matches_reference_on_rigs(rig_grid):
     _assert_fp32_close(got, ref)
 
 
-def _eager_lowp(q, k, v, go, ga, scale, gather_elements: int = 1 << 29):
-    """PyTorch's own eager attention in q's dtype over padded candidate lists: (out, dq, dk,
-    dv), the baseline docs/spec.md section 4 measures low precision against. Queries go in
-    chunks of at most ``gather_elements`` gathered values; dk, dv of the chunks are summed in
-    float32."""
-    nbr_off, nbr_idx = torch_ref.window_neighbors(*ga)
-    count = nbr_off[1:] - nbr_off[:-1]
-    n, h, c = q.shape
-    m = max(int(count.max()), 1) if n else 1
-    rows = max(1, gather_elements // (m * h * c))
-    slot = torch.arange(m, device=q.device)
-    k, v = (x.detach().requires_grad_(True) for x in (k, v))
-    out, dq = torch.empty_like(q), torch.empty_like(q)
-    dk = torch.zeros(q.shape, dtype=torch.float32, device=q.device)
-    dv = torch.zeros_like(dk)
-    for lo in range(0, n, rows):
-        hi = min(n, lo + rows)
-        mask = slot[None, :] < count[lo:hi, None]
-        idx = torch.where(mask, nbr_off[lo:hi, None] + slot[None, :], 0)
-        idx = nbr_idx[idx.clamp(max=max(nbr_idx.numel() - 1, 0))] if nbr_idx.numel() else idx
-        qc = q.detach()[lo:hi].requires_grad_(True)
-        s = torch.einsum("thc,tmhc->thm", qc, k[idx]) * scale
-        s = s.masked_fill(~mask[:, None, :], -math.inf)
-        p = torch.softmax(s, dim=-1).nan_to_num(0.0)
-        oc = torch.einsum("thm,tmhc->thc", p, v[idx])
-        gq, gk, gv = torch.autograd.grad(oc, (qc, k, v), go[lo:hi])
-        out[lo:hi], dq[lo:hi] = oc.detach(), gq
-        dk += gk.float()
-        dv += gv.float()
-    return out, dq, dk.to(q.dtype), dv.to(q.dtype)
-
-
 @gpu
 @pytest.mark.parametrize("dtype", LOW)
 def test_low_precision_within_twice_torch_eager(rig_grid, dtype):
@@ -332,7 +306,7 @@ def test_low_precision_within_twice_torch_eager(rig_grid, dtype):
     out, lse, dq, dk, dv = _triton_fwd_bwd(q, k, v, go, ga, 48**-0.5)
     assert out.dtype == dtype and lse.dtype == torch.float32 and dk.dtype == dtype
     ref = _rig_reference(q, k, v, go, ga, 48**-0.5, n)
-    eager = _eager_lowp(q, k, v, go, ga, 48**-0.5)
+    eager = eager_padded_attention(q, k, v, go, *torch_ref.window_neighbors(*ga), 48**-0.5)
     for name, g, e, r in zip(("out", "dq", "dk", "dv"), (out, dq, dk, dv), eager,
                              (ref[0], *ref[2:])):
         err, base = rel_err(g, r), rel_err(e, r)

@@ -106,6 +106,82 @@ def _window_column(cell, a, n_theta):
 
 
 @triton.jit
+def _strip_window(pid, offsets_ptr, S, strips_per_row, n_theta, n_h, r, len1,
+                  RANGES: tl.constexpr):
+    """Strip ``pid``: its first cell c0, window start a, the sorted positions [b, e) of its
+    tokens, and its window as one run of keys (jr, start, shift, n_keys: see _window_keys)."""
+    c0, n, a, ln, first_row, n_rows = _strip_geometry(
+        pid, S, strips_per_row, n_theta, n_h, r, len1)
+    b = tl.load(offsets_ptr + c0)
+    e = tl.load(offsets_ptr + c0 + n)
+    jr, start, shift, n_keys = _window_keys(offsets_ptr, first_row, n_rows, a, ln, n_theta,
+                                            RANGES)
+    return c0, a, b, e, jr, start, shift, n_keys
+
+
+@triton.jit
+def _strip_tile(m0, e, c0, order_ptr, cell_ptr, img_ptr, row_stride, h, C,
+                BLOCK_M: tl.constexpr):
+    """The strip's tokens at sorted positions m0 .. m0 + BLOCK_M - 1 (those below e exist):
+    which exist, their token ids, strip columns, cameras and offsets of their (h) rows."""
+    p = m0 + tl.arange(0, BLOCK_M)
+    m = p < e
+    t = tl.load(order_ptr + p, mask=m, other=0)
+    i = tl.load(cell_ptr + t, mask=m, other=0) - c0
+    img = tl.load(img_ptr + t, mask=m, other=0)
+    row = t * row_stride + h * C
+    return m, t, i, img, row
+
+
+@triton.jit
+def _window_block(k0, n_keys, jr, start, shift, order_ptr, cell_ptr, img_ptr, a, n_theta, len1,
+                  i, m, img, row_stride, h, C, EXCLUDE: tl.constexpr, BLOCK_N: tl.constexpr):
+    """Window keys k0 .. k0 + BLOCK_N - 1 against a strip tile (strip columns i, existence m,
+    cameras img, each (BLOCK_M,)): the keys' token ids, existence and row offsets (BLOCK_N,),
+    and the (BLOCK_M, BLOCK_N) mask of pairs in the relation."""
+    pk, km = _key_positions(k0, n_keys, jr, start, shift, BLOCK_N)
+    tk = tl.load(order_ptr + pk, mask=km, other=0)
+    xk = _window_column(tl.load(cell_ptr + tk, mask=km, other=0), a, n_theta)
+    dx = xk[None, :] - i[:, None]
+    ok = m[:, None] & km[None, :] & (dx >= 0) & (dx < len1)
+    if EXCLUDE:
+        imgk = tl.load(img_ptr + tk, mask=km, other=0)
+        ok = ok & (imgk[None, :] != img[:, None])
+    krow = tk * row_stride + h * C
+    return tk, km, krow, ok
+
+
+@triton.jit
+def _load_rows(x_ptr, y_ptr, row, m, offs_c, cmask):
+    """Rows ``row`` (where m) of x and y, (len(row), BLOCK_C) zero-padded, and their mask."""
+    mask = m[:, None] & cmask[None, :]
+    x = tl.load(x_ptr + row[:, None] + offs_c[None, :], mask=mask, other=0.0)
+    y = tl.load(y_ptr + row[:, None] + offs_c[None, :], mask=mask, other=0.0)
+    return x, y, mask
+
+
+@triton.jit
+def _dot_t(x, y, IEEE: tl.constexpr):
+    """x @ y^T in float32; IEEE (float32 inputs): full float32 products, no TF32."""
+    if IEEE:
+        d = tl.dot(x, tl.trans(y), input_precision="ieee")
+    else:
+        d = tl.dot(x, tl.trans(y))
+    return d
+
+
+@triton.jit
+def _dot_p(p, x, IEEE: tl.constexpr):
+    """p @ x for float32 p: in float32 where IEEE, else with p rounded to x's dtype (the
+    tensor-core path of low precision)."""
+    if IEEE:
+        d = tl.dot(p, x.to(tl.float32), input_precision="ieee")
+    else:
+        d = tl.dot(p.to(x.dtype), x)
+    return d
+
+
+@triton.jit
 def attention_fwd_kernel(
     q_ptr, k_ptr, v_ptr, cell_ptr, img_ptr, order_ptr, offsets_ptr, out_ptr, lse_ptr,
     H, C, n_theta, n_h, r, len1, S, strips_per_row, scale_log2,
@@ -115,54 +191,32 @@ def attention_fwd_kernel(
     """out[t, h] and lse[t, h] of the strip's tokens t, for head program_id(1)."""
     pid = tl.program_id(0)
     h = tl.program_id(1).to(tl.int64)
-    c0, n, a, ln, first_row, n_rows = _strip_geometry(
-        pid, S, strips_per_row, n_theta, n_h, r, len1)
-    qb = tl.load(offsets_ptr + c0)
-    qe = tl.load(offsets_ptr + c0 + n)
-    jr, start, shift, n_keys = _window_keys(offsets_ptr, first_row, n_rows, a, ln, n_theta,
-                                            RANGES)
+    c0, a, qb, qe, jr, start, shift, n_keys = _strip_window(
+        pid, offsets_ptr, S, strips_per_row, n_theta, n_h, r, len1, RANGES)
     row_stride = H * C
     offs_c = tl.arange(0, BLOCK_C)
     cmask = offs_c < C
     for m0 in range(qb, qe, BLOCK_M):
-        pq = m0 + tl.arange(0, BLOCK_M)
-        qm = pq < qe
-        tq = tl.load(order_ptr + pq, mask=qm, other=0)
-        iq = tl.load(cell_ptr + tq, mask=qm, other=0) - c0
-        imgq = tl.load(img_ptr + tq, mask=qm, other=0)
-        qrow = tq * row_stride + h * C
+        qm, tq, iq, imgq, qrow = _strip_tile(m0, qe, c0, order_ptr, cell_ptr, img_ptr,
+                                             row_stride, h, C, BLOCK_M)
         qt = tl.load(q_ptr + qrow[:, None] + offs_c[None, :],
                      mask=qm[:, None] & cmask[None, :], other=0.0)
         m_i = tl.full([BLOCK_M], float("-inf"), tl.float32)
         l_i = tl.zeros([BLOCK_M], tl.float32)
         acc = tl.zeros([BLOCK_M, BLOCK_C], tl.float32)
         for k0 in range(0, n_keys, BLOCK_N):
-            pk, km = _key_positions(k0, n_keys, jr, start, shift, BLOCK_N)
-            tk = tl.load(order_ptr + pk, mask=km, other=0)
-            xk = _window_column(tl.load(cell_ptr + tk, mask=km, other=0), a, n_theta)
-            dx = xk[None, :] - iq[:, None]
-            ok = qm[:, None] & km[None, :] & (dx >= 0) & (dx < len1)
-            if EXCLUDE:
-                imgk = tl.load(img_ptr + tk, mask=km, other=0)
-                ok = ok & (imgk[None, :] != imgq[:, None])
-            krow = tk * row_stride + h * C
-            kv_mask = km[:, None] & cmask[None, :]
-            kt = tl.load(k_ptr + krow[:, None] + offs_c[None, :], mask=kv_mask, other=0.0)
-            vt = tl.load(v_ptr + krow[:, None] + offs_c[None, :], mask=kv_mask, other=0.0)
-            if IEEE:
-                s = tl.dot(qt, tl.trans(kt), input_precision="ieee")
-            else:
-                s = tl.dot(qt, tl.trans(kt))
+            tk, km, krow, ok = _window_block(k0, n_keys, jr, start, shift, order_ptr, cell_ptr,
+                                             img_ptr, a, n_theta, len1, iq, qm, imgq,
+                                             row_stride, h, C, EXCLUDE, BLOCK_N)
+            kt, vt, _ = _load_rows(k_ptr, v_ptr, krow, km, offs_c, cmask)
+            s = _dot_t(qt, kt, IEEE)
             s = tl.where(ok, s * scale_log2, float("-inf"))
             m_new = tl.maximum(m_i, tl.max(s, axis=1))
             ref = tl.where(m_new == float("-inf"), 0.0, m_new)  # no (-inf) - (-inf)
             alpha = tl.exp2(m_i - ref)
             p = tl.exp2(s - ref[:, None])
             l_i = l_i * alpha + tl.sum(p, axis=1)
-            if IEEE:
-                pv = tl.dot(p, vt.to(tl.float32), input_precision="ieee")
-            else:
-                pv = tl.dot(p.to(vt.dtype), vt)
+            pv = _dot_p(p, vt, IEEE)
             acc = acc * alpha[:, None] + pv
             m_i = m_new
         has = l_i > 0.0
@@ -187,55 +241,30 @@ def attention_bwd_dq_kernel(
     of the same rows (written for the dK/dV pass)."""
     pid = tl.program_id(0)
     h = tl.program_id(1).to(tl.int64)
-    c0, n, a, ln, first_row, n_rows = _strip_geometry(
-        pid, S, strips_per_row, n_theta, n_h, r, len1)
-    qb = tl.load(offsets_ptr + c0)
-    qe = tl.load(offsets_ptr + c0 + n)
-    jr, start, shift, n_keys = _window_keys(offsets_ptr, first_row, n_rows, a, ln, n_theta,
-                                            RANGES)
+    c0, a, qb, qe, jr, start, shift, n_keys = _strip_window(
+        pid, offsets_ptr, S, strips_per_row, n_theta, n_h, r, len1, RANGES)
     row_stride = H * C
     offs_c = tl.arange(0, BLOCK_C)
     cmask = offs_c < C
     for m0 in range(qb, qe, BLOCK_M):
-        pq = m0 + tl.arange(0, BLOCK_M)
-        qm = pq < qe
-        tq = tl.load(order_ptr + pq, mask=qm, other=0)
-        iq = tl.load(cell_ptr + tq, mask=qm, other=0) - c0
-        imgq = tl.load(img_ptr + tq, mask=qm, other=0)
-        qrow = tq * row_stride + h * C
-        rmask = qm[:, None] & cmask[None, :]
-        qt = tl.load(q_ptr + qrow[:, None] + offs_c[None, :], mask=rmask, other=0.0)
-        dot_ = tl.load(do_ptr + qrow[:, None] + offs_c[None, :], mask=rmask, other=0.0)
+        qm, tq, iq, imgq, qrow = _strip_tile(m0, qe, c0, order_ptr, cell_ptr, img_ptr,
+                                             row_stride, h, C, BLOCK_M)
+        qt, dot_, rmask = _load_rows(q_ptr, do_ptr, qrow, qm, offs_c, cmask)
         ot = tl.load(o_ptr + qrow[:, None] + offs_c[None, :], mask=rmask, other=0.0)
         delta = tl.sum(dot_.to(tl.float32) * ot.to(tl.float32), axis=1)
         tl.store(delta_ptr + tq * H + h, delta, mask=qm)
         lse2 = tl.load(lse_ptr + tq * H + h, mask=qm, other=0.0) * 1.4426950408889634
         dq = tl.zeros([BLOCK_M, BLOCK_C], tl.float32)
         for k0 in range(0, n_keys, BLOCK_N):
-            pk, km = _key_positions(k0, n_keys, jr, start, shift, BLOCK_N)
-            tk = tl.load(order_ptr + pk, mask=km, other=0)
-            xk = _window_column(tl.load(cell_ptr + tk, mask=km, other=0), a, n_theta)
-            dx = xk[None, :] - iq[:, None]
-            ok = qm[:, None] & km[None, :] & (dx >= 0) & (dx < len1)
-            if EXCLUDE:
-                imgk = tl.load(img_ptr + tk, mask=km, other=0)
-                ok = ok & (imgk[None, :] != imgq[:, None])
-            krow = tk * row_stride + h * C
-            kv_mask = km[:, None] & cmask[None, :]
-            kt = tl.load(k_ptr + krow[:, None] + offs_c[None, :], mask=kv_mask, other=0.0)
-            vt = tl.load(v_ptr + krow[:, None] + offs_c[None, :], mask=kv_mask, other=0.0)
-            if IEEE:
-                s = tl.dot(qt, tl.trans(kt), input_precision="ieee")
-                dp = tl.dot(dot_, tl.trans(vt), input_precision="ieee")
-            else:
-                s = tl.dot(qt, tl.trans(kt))
-                dp = tl.dot(dot_, tl.trans(vt))
+            tk, km, krow, ok = _window_block(k0, n_keys, jr, start, shift, order_ptr, cell_ptr,
+                                             img_ptr, a, n_theta, len1, iq, qm, imgq,
+                                             row_stride, h, C, EXCLUDE, BLOCK_N)
+            kt, vt, _ = _load_rows(k_ptr, v_ptr, krow, km, offs_c, cmask)
+            s = _dot_t(qt, kt, IEEE)
+            dp = _dot_t(dot_, vt, IEEE)
             p = tl.where(ok, tl.exp2(s * scale_log2 - lse2[:, None]), 0.0)
             ds = p * (dp - delta[:, None])
-            if IEEE:
-                dq += tl.dot(ds, kt.to(tl.float32), input_precision="ieee")
-            else:
-                dq += tl.dot(ds.to(kt.dtype), kt)
+            dq += _dot_p(ds, kt, IEEE)
         tl.store(dq_ptr + qrow[:, None] + offs_c[None, :],
                  (dq * scale).to(dq_ptr.dtype.element_ty), mask=rmask)
 
@@ -252,57 +281,31 @@ def attention_bwd_dkdv_kernel(
     (the relation is symmetric): dV_j = sum_t P_tj dO_t, dK_j = scale sum_t dS_tj Q_t."""
     pid = tl.program_id(0)
     h = tl.program_id(1).to(tl.int64)
-    c0, n, a, ln, first_row, n_rows = _strip_geometry(
-        pid, S, strips_per_row, n_theta, n_h, r, len1)
-    kb = tl.load(offsets_ptr + c0)
-    ke = tl.load(offsets_ptr + c0 + n)
-    jr, start, shift, n_keys = _window_keys(offsets_ptr, first_row, n_rows, a, ln, n_theta,
-                                            RANGES)
+    c0, a, kb, ke, jr, start, shift, n_keys = _strip_window(
+        pid, offsets_ptr, S, strips_per_row, n_theta, n_h, r, len1, RANGES)
     row_stride = H * C
     offs_c = tl.arange(0, BLOCK_C)
     cmask = offs_c < C
     for m0 in range(kb, ke, BLOCK_M):
-        pk = m0 + tl.arange(0, BLOCK_M)
-        km = pk < ke
-        tk = tl.load(order_ptr + pk, mask=km, other=0)
-        ik = tl.load(cell_ptr + tk, mask=km, other=0) - c0
-        imgk = tl.load(img_ptr + tk, mask=km, other=0)
-        krow = tk * row_stride + h * C
-        rmask = km[:, None] & cmask[None, :]
-        kt = tl.load(k_ptr + krow[:, None] + offs_c[None, :], mask=rmask, other=0.0)
-        vt = tl.load(v_ptr + krow[:, None] + offs_c[None, :], mask=rmask, other=0.0)
+        km, tk, ik, imgk, krow = _strip_tile(m0, ke, c0, order_ptr, cell_ptr, img_ptr,
+                                             row_stride, h, C, BLOCK_M)
+        kt, vt, rmask = _load_rows(k_ptr, v_ptr, krow, km, offs_c, cmask)
         dk = tl.zeros([BLOCK_M, BLOCK_C], tl.float32)
         dv = tl.zeros([BLOCK_M, BLOCK_C], tl.float32)
         for k0 in range(0, n_keys, BLOCK_N):
-            pq, qm = _key_positions(k0, n_keys, jr, start, shift, BLOCK_N)
-            tq = tl.load(order_ptr + pq, mask=qm, other=0)
-            xq = _window_column(tl.load(cell_ptr + tq, mask=qm, other=0), a, n_theta)
-            dx = xq[None, :] - ik[:, None]
-            ok = km[:, None] & qm[None, :] & (dx >= 0) & (dx < len1)
-            if EXCLUDE:
-                imgq = tl.load(img_ptr + tq, mask=qm, other=0)
-                ok = ok & (imgq[None, :] != imgk[:, None])
-            qrow = tq * row_stride + h * C
-            q_mask = qm[:, None] & cmask[None, :]
-            qt = tl.load(q_ptr + qrow[:, None] + offs_c[None, :], mask=q_mask, other=0.0)
-            dot_ = tl.load(do_ptr + qrow[:, None] + offs_c[None, :], mask=q_mask, other=0.0)
+            tq, qm, qrow, ok = _window_block(k0, n_keys, jr, start, shift, order_ptr, cell_ptr,
+                                             img_ptr, a, n_theta, len1, ik, km, imgk,
+                                             row_stride, h, C, EXCLUDE, BLOCK_N)
+            qt, dot_, _ = _load_rows(q_ptr, do_ptr, qrow, qm, offs_c, cmask)
             lse2 = tl.load(lse_ptr + tq * H + h, mask=qm, other=0.0) * 1.4426950408889634
             delta = tl.load(delta_ptr + tq * H + h, mask=qm, other=0.0)
-            if IEEE:
-                s = tl.dot(kt, tl.trans(qt), input_precision="ieee")
-                dp = tl.dot(vt, tl.trans(dot_), input_precision="ieee")
-            else:
-                s = tl.dot(kt, tl.trans(qt))
-                dp = tl.dot(vt, tl.trans(dot_))
+            s = _dot_t(kt, qt, IEEE)
+            dp = _dot_t(vt, dot_, IEEE)
             # masked pairs may hold lse = -inf (a query with no candidates): where, not *
             p = tl.where(ok, tl.exp2(s * scale_log2 - lse2[None, :]), 0.0)
             ds = p * (dp - delta[None, :])
-            if IEEE:
-                dv += tl.dot(p, dot_.to(tl.float32), input_precision="ieee")
-                dk += tl.dot(ds, qt.to(tl.float32), input_precision="ieee")
-            else:
-                dv += tl.dot(p.to(dot_.dtype), dot_)
-                dk += tl.dot(ds.to(qt.dtype), qt)
+            dv += _dot_p(p, dot_, IEEE)
+            dk += _dot_p(ds, qt, IEEE)
         tl.store(dk_ptr + krow[:, None] + offs_c[None, :],
                  (dk * scale).to(dk_ptr.dtype.element_ty), mask=rmask)
         tl.store(dv_ptr + krow[:, None] + offs_c[None, :], dv.to(dv_ptr.dtype.element_ty),

@@ -105,50 +105,21 @@ def _common(q: Tensor, offsets: Tensor, n_theta: int, n_h: int, window: int, exc
     return layout, key
 
 
-def _launch_fwd(q, k, v, cell, image_id, order, offsets, out, lse, n_theta, n_h, window,
-                exclude, scale, layout: StripLayout, config: TritonConfig) -> None:
+def _launch(kernel, tensors: tuple[Tensor, ...], scales: tuple[float, ...], n_theta: int,
+            n_h: int, window: int, exclude: bool, layout: StripLayout,
+            config: TritonConfig) -> None:
+    """One launch of an attention kernel over (strips, heads). ``tensors``: its tensor
+    arguments in its order, q (T, H, C) first; ``scales``: its trailing scalars (the forward
+    takes scale * LOG2E, the backward kernels scale and scale * LOG2E)."""
+    q = tensors[0]
     if _no_launch(q):
         return
     _, n_heads, head_dim = q.shape
     grid = (layout.n_strips, n_heads)
-    _launchable(attention_fwd_kernel)[grid](
-        q, k, v, cell, image_id, order, offsets, out, lse,
+    _launchable(kernel)[grid](
+        *tensors,
         n_heads, head_dim, n_theta, n_h, (window - 1) // 2, _window_len(n_theta, window),
-        layout.strip, layout.strips_per_row, scale * LOG2E,
-        EXCLUDE=bool(exclude), IEEE=q.dtype == torch.float32, BLOCK_M=layout.block_m,
-        BLOCK_N=layout.block_n, BLOCK_C=layout.block_c,
-        RANGES=_ranges(window), num_warps=config.num_warps,
-        num_stages=config.num_stages,
-    )
-
-
-def _launch_dq(q, k, v, do, out, lse, cell, image_id, order, offsets, dq, delta, n_theta, n_h,
-               window, exclude, scale, layout: StripLayout, config: TritonConfig) -> None:
-    if _no_launch(q):
-        return
-    _, n_heads, head_dim = q.shape
-    grid = (layout.n_strips, n_heads)
-    _launchable(attention_bwd_dq_kernel)[grid](
-        q, k, v, do, out, lse, cell, image_id, order, offsets, dq, delta,
-        n_heads, head_dim, n_theta, n_h, (window - 1) // 2, _window_len(n_theta, window),
-        layout.strip, layout.strips_per_row, scale, scale * LOG2E,
-        EXCLUDE=bool(exclude), IEEE=q.dtype == torch.float32, BLOCK_M=layout.block_m,
-        BLOCK_N=layout.block_n, BLOCK_C=layout.block_c,
-        RANGES=_ranges(window), num_warps=config.num_warps,
-        num_stages=config.num_stages,
-    )
-
-
-def _launch_dkdv(q, k, v, do, lse, delta, cell, image_id, order, offsets, dk, dv, n_theta, n_h,
-                 window, exclude, scale, layout: StripLayout, config: TritonConfig) -> None:
-    if _no_launch(q):
-        return
-    _, n_heads, head_dim = q.shape
-    grid = (layout.n_strips, n_heads)
-    _launchable(attention_bwd_dkdv_kernel)[grid](
-        q, k, v, do, lse, delta, cell, image_id, order, offsets, dk, dv,
-        n_heads, head_dim, n_theta, n_h, (window - 1) // 2, _window_len(n_theta, window),
-        layout.strip, layout.strips_per_row, scale, scale * LOG2E,
+        layout.strip, layout.strips_per_row, *scales,
         EXCLUDE=bool(exclude), IEEE=q.dtype == torch.float32, BLOCK_M=layout.block_m,
         BLOCK_N=layout.block_n, BLOCK_C=layout.block_c,
         RANGES=_ranges(window), num_warps=config.num_warps,
@@ -176,11 +147,11 @@ def attention_fwd(q: Tensor, k: Tensor, v: Tensor, cell: Tensor, image_id: Tenso
     if q.shape[0] == 0 or q.shape[1] == 0:
         return out, lse
     layout, key = _common(q, offsets, n_theta, n_h, window, exclude_same_image)
-    args = (q, k, v, cell, image_id, order, offsets, out, lse, n_theta, n_h, window,
-            exclude_same_image, scale, layout)
+    args = ((q, k, v, cell, image_id, order, offsets, out, lse), (scale * LOG2E,), n_theta,
+            n_h, window, exclude_same_image, layout)
     config = choose_config("fwd", key, layout, (q, k, v),
-                           lambda c: _launch_fwd(*args, c))
-    _launch_fwd(*args, config)
+                           lambda c: _launch(attention_fwd_kernel, *args, c))
+    _launch(attention_fwd_kernel, *args, config)
     return out, lse
 
 
@@ -206,16 +177,15 @@ def attention_bwd(grad_out: Tensor, q: Tensor, k: Tensor, v: Tensor, out: Tensor
     delta = torch.empty(q.shape[:2], dtype=torch.float32, device=q.device)
     layout, key = _common(q, offsets, n_theta, n_h, window, exclude_same_image)
     geo = (cell, image_id, order, offsets)
-    dq_args = (q, k, v, do, out, lse, *geo, dq, delta, n_theta, n_h, window,
-               exclude_same_image, scale, layout)
+    rest = ((scale, scale * LOG2E), n_theta, n_h, window, exclude_same_image, layout)
+    dq_args = ((q, k, v, do, out, lse, *geo, dq, delta), *rest)
     config = choose_config("bwd_dq", key, layout, (q, k, v),
-                           lambda c: _launch_dq(*dq_args, c))
-    _launch_dq(*dq_args, config)
-    kv_args = (q, k, v, do, lse, delta, *geo, dk, dv, n_theta, n_h, window,
-               exclude_same_image, scale, layout)
+                           lambda c: _launch(attention_bwd_dq_kernel, *dq_args, c))
+    _launch(attention_bwd_dq_kernel, *dq_args, config)
+    kv_args = ((q, k, v, do, lse, delta, *geo, dk, dv), *rest)
     config = choose_config("bwd_dkdv", key, layout, (q, k, v),
-                           lambda c: _launch_dkdv(*kv_args, c))
-    _launch_dkdv(*kv_args, config)
+                           lambda c: _launch(attention_bwd_dkdv_kernel, *kv_args, c))
+    _launch(attention_bwd_dkdv_kernel, *kv_args, config)
     return dq, dk, dv
 
 
