@@ -31,7 +31,7 @@ from crossdepth_ops.grid import CylinderGrid
 from crossdepth_ops.ops import custom_ops
 from crossdepth_ops.rigs import make_rig
 
-from .helpers import grid_from_cells, rel_err
+from .helpers import eager_padded_attention, grid_from_cells, rel_err
 from .test_cylinder_bin import extreme_h_cases
 
 DEV = torch.device("cuda")
@@ -117,41 +117,11 @@ EAGER_GATHER_ELEMENTS = 1 << 29
 
 
 def _eager_lowp(q, k, v, grid, go, gather_elements=EAGER_GATHER_ELEMENTS):
-    """PyTorch's own eager attention in q's dtype over padded candidate lists.
-
-    Returns (out, dq, dk, dv), the low-precision baseline docs/spec.md (section 4) measures
-    kernels against.
-    Queries go in chunks whose padded (rows, M, H, C) gather holds at most
-    ``gather_elements`` values. The chunks' dk and dv are summed in float32 (float64 for
-    float64) and rounded once at the end: for one chunk that is exactly one eager call; for
-    several, where one eager call would accumulate them in q's dtype, a baseline no looser.
-    """
-    nbr_off, nbr_idx = cdo.window_neighbors(grid, backend="cuda")
-    count = nbr_off[1:] - nbr_off[:-1]
-    n, h, c = q.shape
-    m = max(int(count.max()), 1) if n else 1
-    rows = max(1, gather_elements // (m * h * c))
-    scale = c**-0.5
-    slot = torch.arange(m, device=DEV)
-    k, v = (x.detach().requires_grad_(True) for x in (k, v))
-    out, dq = torch.empty_like(q), torch.empty_like(q)
-    dk = torch.zeros(q.shape, dtype=torch.promote_types(q.dtype, torch.float32), device=q.device)
-    dv = torch.zeros_like(dk)
-    for lo in range(0, n, rows):
-        hi = min(n, lo + rows)
-        mask = slot[None, :] < count[lo:hi, None]
-        idx = torch.where(mask, nbr_off[lo:hi, None] + slot[None, :], 0)
-        idx = nbr_idx[idx.clamp(max=max(nbr_idx.numel() - 1, 0))] if nbr_idx.numel() else idx
-        qc = q.detach()[lo:hi].requires_grad_(True)
-        s = torch.einsum("thc,tmhc->thm", qc, k[idx]) * scale
-        s = s.masked_fill(~mask[:, None, :], -math.inf)
-        p = torch.softmax(s, dim=-1).nan_to_num(0.0)
-        oc = torch.einsum("thm,tmhc->thc", p, v[idx])
-        gq, gk, gv = torch.autograd.grad(oc, (qc, k, v), go[lo:hi])
-        out[lo:hi], dq[lo:hi] = oc.detach(), gq
-        dk += gk.to(dk.dtype)
-        dv += gv.to(dv.dtype)
-    return out, dq, dk.to(q.dtype), dv.to(q.dtype)
+    """PyTorch's own eager attention in q's dtype over the grid's padded candidate lists
+    (tests/helpers.eager_padded_attention): (out, dq, dk, dv), the low-precision baseline
+    docs/spec.md (section 4) measures kernels against."""
+    return eager_padded_attention(q, k, v, go, *cdo.window_neighbors(grid, backend="cuda"),
+                                  q.shape[-1] ** -0.5, gather_elements)
 
 
 # ---------------------------------------------------------------------------------------
