@@ -9,9 +9,10 @@
 # The stages named run in that order (default: all four). Each stage logs to
 # OUT_DIR/<stage>.log and adds one line to OUT_DIR/summary.txt (default OUT_DIR:
 # benchmarks/out/gpu_check). The build's objects stay in build/ and the extension in
-# crossdepth_ops/, so a later call can run the remaining stages: on an H100 the build (16 jobs)
-# takes about 2-3 minutes and the GPU tests about 6, so where one call is limited to about
-# 10 minutes, run `build test`, then `sanitize report`.
+# crossdepth_ops/, so a later call can run the remaining stages. On an H200 host the build
+# (sm_90a, 16 jobs) took 169 s, and the GPU tests ran at about 0.4 ids a second (some 330 ids
+# in all, so well over 10 minutes): where one call is limited to about 10 minutes, run
+# `build`, then `test` over parts of the test files (TEST_PATHS), then `sanitize report`.
 #
 # Environment (defaults in brackets):
 #   PY                    the Python with the CUDA torch [python3]
