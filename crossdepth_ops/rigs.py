@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -281,6 +282,48 @@ def _sample_scene(seed: int) -> tuple[torch.Tensor, torch.Tensor]:
     return torch.cat([wall_xy, wall_r]), boxes
 
 
+def _scene_in_ego(
+    wall: torch.Tensor, boxes: torch.Tensor, pose: tuple[float, float, float]
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """A scene (as ``_sample_scene`` returns it) seen from the ego at a planar pose.
+
+    Args:
+        wall: (3,) float64 cylinder (centre x, centre y, radius) in the scene frame.
+        boxes: (M, 6) float64 boxes in the scene frame.
+        pose: (x, y, yaw in degrees) of the ego in the scene frame.
+
+    Returns:
+        wall (3,) and boxes (M, 6) in that ego's frame: the ground stays at z = 0, centres
+        move by the inverse pose and box yaws turn by -yaw.
+    """
+    x, y, yaw = pose
+    a = math.radians(yaw)
+    cos, sin = math.cos(a), math.sin(a)
+
+    def to_ego(px: torch.Tensor, py: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        dx, dy = px - x, py - y
+        return cos * dx + sin * dy, -sin * dx + cos * dy
+
+    wx, wy = to_ego(wall[0:1], wall[1:2])
+    bx, by = to_ego(boxes[:, 0], boxes[:, 1])
+    moved = torch.stack([bx, by, boxes[:, 2] - a, boxes[:, 3], boxes[:, 4], boxes[:, 5]], -1)
+    return torch.cat([wx, wy, wall[2:]]), moved
+
+
+def _cameras_free(wall: torch.Tensor, boxes: torch.Tensor, centres: torch.Tensor) -> bool:
+    """True if every camera centre (N, 3) lies inside the wall (3,) and outside the boxes."""
+    r = torch.linalg.vector_norm(centres[:, :2] - wall[None, :2], dim=-1)
+    lx = centres[:, None, 0] - boxes[None, :, 0]
+    ly = centres[:, None, 1] - boxes[None, :, 1]
+    cos, sin = torch.cos(boxes[:, 2]), torch.sin(boxes[:, 2])
+    inside = (
+        ((cos * lx + sin * ly).abs() <= boxes[:, 3])
+        & ((-sin * lx + cos * ly).abs() <= boxes[:, 4])
+        & (centres[:, None, 2] <= boxes[:, 5])
+    )
+    return bool((r < wall[2]).all()) and not bool(inside.any())
+
+
 def _slab(lo: float, hi: float, inv_d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Entry and exit ray lengths of the slab lo <= t * d <= hi (lo, hi relative to origin)."""
     t1, t2 = lo * inv_d, hi * inv_d
@@ -427,6 +470,7 @@ def make_rig(
     patch: int = 16,
     max_depth: float = 80.0,
     yaw_offset_deg: float = 0.0,
+    ego_poses: Sequence[tuple[float, float, float]] | None = None,
 ) -> SyntheticRig:
     """Ray-cast a batch of synthetic surround-view frames.
 
@@ -445,6 +489,11 @@ def make_rig(
             degrees counter-clockwise about the vertical axis; the scenes stay where they
             are. 45 puts the theta = +-pi seam of the cylinder grid inside the overlap of the
             back-left and back cameras (0, the default, keeps it inside the back camera).
+        ego_poses: one planar pose (x, y, yaw in degrees) of the ego in the scene frame per
+            frame: every frame then sees the one scene of frame 0 from its own pose, a
+            vehicle moving through a static scene (every camera must stay inside the wall
+            and outside the boxes). None (the default): each frame is its own scene, seen
+            from the scene origin.
 
     Returns:
         A ``SyntheticRig`` with B = n_frames, N = 6 cameras, float32 tensors on ``device``.
@@ -463,6 +512,19 @@ def make_rig(
     is_number = isinstance(yaw_offset_deg, (int, float)) and not isinstance(yaw_offset_deg, bool)
     if not (is_number and math.isfinite(yaw_offset_deg)):
         raise ValueError(f"yaw_offset_deg must be a finite number, got {yaw_offset_deg!r}")
+    if ego_poses is not None:
+        try:
+            poses = [tuple(p) for p in ego_poses]
+        except TypeError:
+            poses = []
+        if len(poses) != n_frames or not all(
+            len(p) == 3 and all(isinstance(v, (int, float)) and math.isfinite(v) for v in p)
+            for p in poses
+        ):
+            raise ValueError(
+                f"ego_poses must hold n_frames = {n_frames} finite (x, y, yaw_deg) triples, "
+                f"got {ego_poses!r}"
+            )
     device = torch.device("cpu") if device is None else torch.device(device)
 
     hp, wp = CONFIGS[config]
@@ -475,7 +537,16 @@ def make_rig(
     intrinsics = intrinsics64.float().to(device)
 
     # Per-frame seeds (seed, b) -> one integer, so frame b never depends on n_frames.
-    scenes = [_sample_scene(seed * (1 << 20) + b) for b in range(n_frames)]
+    if ego_poses is None:
+        scenes = [_sample_scene(seed * (1 << 20) + b) for b in range(n_frames)]
+    else:
+        scene = _sample_scene(seed * (1 << 20))
+        scenes = [_scene_in_ego(*scene, p) for p in poses]
+        for b, (w, bx) in enumerate(scenes):
+            if not _cameras_free(w, bx, cam_to_ego64[:, :3, 3]):
+                raise ValueError(
+                    f"ego_poses[{b}] = {poses[b]} puts a camera outside the wall or inside a box"
+                )
     wall = torch.stack([w for w, _ in scenes]).float().to(device)
     boxes = torch.stack([bx for _, bx in scenes])  # (B, M, 6) float64, host
     # Culling runs on the host copies, so nothing is read back from the device.

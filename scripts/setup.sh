@@ -2,7 +2,8 @@
 # Idempotent set-up: a virtual environment in .venv with torch and crossdepth_ops installed
 # (editable, no build isolation, so the extension builds against the torch in the venv when
 # that torch is a CUDA build and nvcc is found; otherwise the CPU backends install alone),
-# with the extras the README's two commands need: test, bench and warp (the Warp backend), and
+# with the extras the README's two commands need: test, bench, warp (the Warp backend) and train
+# (kornia, for the training losses), and
 # Triton where torch has none.
 #   TORCH_SPEC   the torch requirement to install when the venv has none (default torch==2.13.0,
 #                the CPU build; pick a CUDA build on a GPU machine)
@@ -22,5 +23,5 @@ fi
 if ! .venv/bin/python -c "import triton" 2>/dev/null; then
     .venv/bin/pip install -q "triton==3.7.1"
 fi
-.venv/bin/pip install -q --no-build-isolation -e ".[test,bench,warp]"
+.venv/bin/pip install -q --no-build-isolation -e ".[test,bench,warp,train]"
 .venv/bin/python -c "import crossdepth_ops as c, torch; print('crossdepth_ops', c.__version__, 'torch', torch.__version__, 'backends on cpu:', c.available_backends(torch.device('cpu')))"
