@@ -79,3 +79,14 @@ def test_imagenet_resnet18_state_dict_fills_encoder(tmp_path) -> None:
     del state["layer4.1.bn2.weight"]
     with pytest.raises(RuntimeError, match="layer4.1.bn2.weight"):
         PoseNet().load_weights(state)
+
+
+def test_transform_from_vector_is_float32_for_a_bf16_vector() -> None:
+    """Under bf16 autocast the pose decoder's output is bf16; the rigid transform is built in
+    float32 from it, so the rotation is as orthonormal as float32 allows."""
+    vec = torch.tensor([[0.3, -0.2, 0.1, 1.0, 2.0, -0.5]], dtype=torch.bfloat16)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        m = transform_from_vector(vec)
+    assert m.dtype == torch.float32
+    r = m[0, :3, :3]
+    torch.testing.assert_close(r @ r.T, torch.eye(3), atol=1e-6, rtol=0)

@@ -113,9 +113,16 @@ class PoseDecoder(nn.Module):
 
 
 def transform_from_vector(vec: torch.Tensor) -> torch.Tensor:
-    """(B, 6) axis-angle + translation -> (B, 4, 4) rigid transforms x -> R x + t."""
+    """(B, 6) axis-angle + translation -> (B, 4, 4) rigid transforms x -> R x + t, in at least
+    float32 (a bf16 network output under autocast would otherwise give a bf16 rotation)."""
     if vec.dim() != 2 or vec.shape[1] != 6:
         raise ValueError(f"vec must have shape (B, 6), got {tuple(vec.shape)}")
+    vec = vec.to(torch.promote_types(vec.dtype, torch.float32))
+    with torch.autocast(vec.device.type, enabled=False):
+        return _transform(vec)
+
+
+def _transform(vec: torch.Tensor) -> torch.Tensor:
     out = torch.zeros(vec.shape[0], 4, 4, dtype=vec.dtype, device=vec.device)
     out[:, :3, :3] = axis_angle_to_rotation_matrix(vec[:, :3])
     out[:, :3, 3] = vec[:, 3:]
