@@ -21,6 +21,7 @@ from torch import Tensor
 
 import crossdepth_ops as cdo
 from crossdepth_ops.grid import CylinderGrid
+from crossdepth_ops.models import CrossDepthNet, VisionTransformer
 
 
 def grid_from_cells(
@@ -449,3 +450,22 @@ def lists_to_csr(lists: list[list[int]]) -> tuple[Tensor, Tensor]:
     offsets[1:] = torch.cumsum(counts, 0)
     index = torch.tensor([s for c in lists for s in c], dtype=torch.int64)
     return offsets, index
+
+
+def shape_family_grid(family: str, *, exclude_same_image: bool, backend: str) -> CylinderGrid:
+    """The random-cell grid of ``SHAPE_FAMILIES[family]`` (seeded by its size), as the
+    shape-family tests of every op build it."""
+    n, n_theta, n_h, window, n_frames = SHAPE_FAMILIES[family]
+    return dense_cell_grid(n, n_theta, n_h, window, n_frames, seed=n + window,
+                           exclude_same_image=exclude_same_image, backend=backend)
+
+
+def tiny_crossdepth_net(*, patch_size: int = 16, lora_rank: int = 0,
+                        **kwargs: object) -> CrossDepthNet:
+    """A CrossDepthNet small enough for CPU tests: a 2-block, 32-wide ViT, a 36 x 8 cylinder
+    grid and a narrow decoder, on the torch backend (``kwargs`` go to CrossDepthNet)."""
+    encoder = VisionTransformer(img_size=64, patch_size=patch_size, embed_dim=32, depth=2,
+                                num_heads=2, lora_rank=lora_rank)
+    return CrossDepthNet(encoder, max_depth=80.0, n_theta=36, n_h=8, num_freqs=4,
+                         backend="torch", num_heads=4, decoder_features=16,
+                         decoder_channels=(8, 16, 16, 32), **kwargs)

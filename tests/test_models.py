@@ -19,25 +19,13 @@ from crossdepth_ops.models import (
 from crossdepth_ops.nn import CameraRayEmbedding
 from crossdepth_ops.rigs import make_rig
 
+from .helpers import tiny_crossdepth_net
+
 N_CAMS = 6
 
 
 def _tiny_net(lora_rank: int = 0, **kwargs: object) -> CrossDepthNet:
-    encoder = VisionTransformer(
-        img_size=64, embed_dim=32, depth=2, num_heads=2, lora_rank=lora_rank
-    )
-    return CrossDepthNet(
-        encoder,
-        max_depth=80.0,
-        n_theta=36,
-        n_h=8,
-        num_freqs=4,
-        backend="torch",
-        num_heads=4,
-        decoder_features=16,
-        decoder_channels=(8, 16, 16, 32),
-        **kwargs,
-    )
+    return tiny_crossdepth_net(lora_rank=lora_rank, **kwargs)
 
 
 def _inputs(b: int, h: int, w: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

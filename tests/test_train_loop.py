@@ -7,9 +7,10 @@ import torch
 
 pytest.importorskip("kornia")
 
-from crossdepth_ops.models import CrossDepthNet, VisionTransformer  # noqa: E402
 from crossdepth_ops.train import losses  # noqa: E402
 from crossdepth_ops.train.data import make_sequence  # noqa: E402
+
+from .helpers import tiny_crossdepth_net  # noqa: E402
 
 STEPS = 40
 
@@ -17,18 +18,7 @@ STEPS = 40
 def test_training_lowers_photometric_loss_and_abs_rel() -> None:
     torch.manual_seed(0)
     seq = make_sequence(3, "paper", seed=0)  # 24 x 40 images, ground-truth ego motion
-    encoder = VisionTransformer(img_size=64, patch_size=8, embed_dim=32, depth=2, num_heads=2)
-    net = CrossDepthNet(
-        encoder,
-        max_depth=80.0,
-        n_theta=36,
-        n_h=8,
-        num_freqs=4,
-        backend="torch",
-        num_heads=4,
-        decoder_features=16,
-        decoder_channels=(8, 16, 16, 32),
-    )
+    net = tiny_crossdepth_net(patch_size=8)
     opt = torch.optim.Adam(net.parameters(), lr=1e-3, betas=(0.9, 0.999))
     images, k, cams, gt = seq.images[1:2], seq.intrinsics[1:2], seq.cam_to_ego[1:2], seq.depth[1:2]
     context = seq.context(1, (0, 2))

@@ -17,6 +17,7 @@ from .helpers import (
     lists_to_csr,
     random_rig_grid,
     seam_crossing_pairs,
+    shape_family_grid,
 )
 
 
@@ -143,17 +144,7 @@ def test_zero_tokens(cpu_backend, n_theta, n_h, window):
 def test_shape_families_match_brute_force(cpu_backend, family, exclude):
     """Every shape family the fast backends are tested on (windows 7-31, one column, one row,
     several frames, n_theta <= 2r, exclusion off), against the pair-by-pair brute force."""
-    n, n_theta, n_h, window, n_frames = SHAPE_FAMILIES[family]
-    grid = dense_cell_grid(
-        n,
-        n_theta,
-        n_h,
-        window,
-        n_frames,
-        seed=n + window,
-        exclude_same_image=exclude,
-        backend=cpu_backend,
-    )
+    grid = shape_family_grid(family, exclude_same_image=exclude, backend=cpu_backend)
     brute = brute_candidates(grid)
     assert sum(map(len, brute)) > 0
     assert _lists(grid, cpu_backend) == brute

@@ -23,6 +23,7 @@ from .helpers import (
     random_rig_grid,
     rel_err,
     seam_crossing_pairs,
+    shape_family_grid,
 )
 
 # Relative Frobenius error allowed against the float64 references: docs/spec.md's bound for
@@ -194,17 +195,8 @@ def test_shape_families_match_dense_reference(cpu_backend, family, exclude):
     """The forward, lse and gradients on every shape family the fast backends are tested on
     (their oracle is the torch reference), against float64 attention under the brute-force
     pair mask."""
-    n, n_theta, n_h, window, n_frames = SHAPE_FAMILIES[family]
-    grid = dense_cell_grid(
-        n,
-        n_theta,
-        n_h,
-        window,
-        n_frames,
-        seed=n + window,
-        exclude_same_image=exclude,
-        backend=cpu_backend,
-    )
+    n, n_theta, _, window, _ = SHAPE_FAMILIES[family]
+    grid = shape_family_grid(family, exclude_same_image=exclude, backend=cpu_backend)
     mask = candidate_mask(brute_candidates(grid))
     for dtype in (torch.float64, torch.float32):
         q, k, v = _qkv(n, 2, 4, dtype, n_theta + window)
